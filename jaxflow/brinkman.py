@@ -1,0 +1,175 @@
+"""Brinkman penalisation of the rigid bodies and the force they take from the fluid.
+
+The penalised momentum equation (Angot, Bruneau & Fabrie 1999) adds
+``-(chi / eta) (u - u_b)`` to the right-hand side, with ``chi`` the solid fraction and
+``u_b`` the rigid-body velocity. It is applied implicitly, as a separate fractional
+step,
+so there is no ``dt <= eta`` limit:
+
+    u <- u + beta (u_b - u),    beta = (dt chi / eta) / (1 + dt chi / eta).
+
+With ``eta = None`` (the default) the limit ``eta -> 0`` is taken with the smooth mask
+as
+the blending weight, ``beta = chi``: the velocity is the rigid-body velocity where the
+cell
+is solid and blends over the mask's band, as in WaterLily's immersion (Weymouth & Yue
+2011).
+
+The force on body k is the momentum the step removes from the fluid where that body's
+mask
+acts (the reaction of the penalisation term), divided by the time step.
+
+All masks are evaluated once, on one static box around all bodies, so the step touches
+only the few thousand cells near the cylinders.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxflow.bodies import rotation_direction, smooth_step, smooth_step_slope
+from jaxflow.grid import Grid
+
+
+class Box(NamedTuple):
+    """A static slice ``[i0:i1, j0:j1]`` of a field and the per-body data on it."""
+
+    i0: int
+    i1: int
+    j0: int
+    j1: int
+
+
+class Penalisation(NamedTuple):
+    """Precomputed masks (all arrays of the box's shape, per body on axis 0)."""
+
+    box_u: Box
+    box_v: Box
+    box_p: Box
+    beta_u: jnp.ndarray  # blending weight at x-faces
+    beta_v: jnp.ndarray
+    share_u: jnp.ndarray  # (n_bodies, ...) each body's part of the mask
+    share_v: jnp.ndarray
+    dir_u: jnp.ndarray  # (n_bodies, ...) rigid-rotation u per unit rotation rate
+    dir_v: jnp.ndarray
+    grad_x: jnp.ndarray  # (n_bodies, ...) d(chi_k)/dx at the cell centres
+    grad_y: jnp.ndarray
+
+
+def _box(lo_x, hi_x, lo_y, hi_y, h, nx, ny):
+    i0 = max(int(np.floor(lo_x / h)) - 2, 0)
+    i1 = min(int(np.ceil(hi_x / h)) + 3, nx)
+    j0 = max(int(np.floor(lo_y / h)) - 2, 0)
+    j1 = min(int(np.ceil(hi_y / h)) + 3, ny)
+    return Box(i0, i1, j0, j1)
+
+
+def make_penalisation(grid: Grid, bodies, width: float, dt: float, eta, dtype):
+    """Masks of ``bodies`` (Circles) on ``grid`` with smoothing half-width ``width``
+    (D).
+
+    Returns None when there are no bodies.
+    """
+    if not bodies:
+        return None
+    lo_x = min(b.x - b.r for b in bodies) - width
+    hi_x = max(b.x + b.r for b in bodies) + width
+    lo_y = min(b.y - b.r for b in bodies) - width
+    hi_y = max(b.y + b.r for b in bodies) + width
+    box_u = _box(lo_x, hi_x, lo_y, hi_y, grid.h, grid.nx + 1, grid.ny)
+    box_v = _box(lo_x, hi_x, lo_y, hi_y, grid.h, grid.nx, grid.ny + 1)
+    box_p = _box(lo_x, hi_x, lo_y, hi_y, grid.h, grid.nx, grid.ny)
+
+    def on(points, box):
+        x, y = points
+        return x[box.i0 : box.i1, box.j0 : box.j1], y[box.i0 : box.i1, box.j0 : box.j1]
+
+    def masks(x, y, component):
+        chi = np.stack([smooth_step(b.signed_distance(x, y), width) for b in bodies])
+        total = chi.sum(0)
+        share = np.where(total > 0, chi / np.where(total > 0, total, 1.0), 0.0)
+        solid = np.minimum(total, 1.0)
+        if eta is None:
+            beta = solid
+        else:
+            k = dt * solid / eta
+            beta = k / (1 + k)
+        direction = np.stack([rotation_direction(b, x, y)[component] for b in bodies])
+        return beta, share, direction
+
+    beta_u, share_u, dir_u = masks(*on(grid.u_points(), box_u), 0)
+    beta_v, share_v, dir_v = masks(*on(grid.v_points(), box_v), 1)
+    xc, yc = on(grid.centres(), box_p)
+    gx, gy = [], []
+    for b in bodies:
+        dx, dy = xc - b.x, yc - b.y
+        rho = np.maximum(np.hypot(dx, dy), 1e-12)
+        slope = smooth_step_slope(b.signed_distance(xc, yc), width)
+        gx.append(slope * dx / rho)
+        gy.append(slope * dy / rho)
+
+    def arr(a):
+        return jnp.asarray(np.asarray(a), dtype=dtype)
+
+    return Penalisation(
+        box_u,
+        box_v,
+        box_p,
+        arr(beta_u),
+        arr(beta_v),
+        arr(share_u),
+        arr(share_v),
+        arr(dir_u),
+        arr(dir_v),
+        arr(gx),
+        arr(gy),
+    )
+
+
+def _cut(f, box):
+    return f[box.i0 : box.i1, box.j0 : box.j1]
+
+
+def penalise(pen: Penalisation, u, v, rotation):
+    """One implicit penalisation step toward the bodies' rigid rotation.
+
+    ``rotation`` has one rate per body (surface speed / U). Returns the new ``(u, v)``
+    and
+    the momentum removed from the fluid per body, ``(n_bodies, 2)``, per unit cell area.
+    """
+    if pen is None:
+        return u, v, jnp.zeros((0, 2), u.dtype)
+    rot = rotation.astype(u.dtype)
+    ub = jnp.einsum("k,kij->ij", rot, pen.share_u * pen.dir_u)
+    vb = jnp.einsum("k,kij->ij", rot, pen.share_v * pen.dir_v)
+    uc = _cut(u, pen.box_u)
+    vc = _cut(v, pen.box_v)
+    du = pen.beta_u * (ub - uc)
+    dv = pen.beta_v * (vb - vc)
+    removed = jnp.stack(
+        [
+            -jnp.einsum("kij,ij->k", pen.share_u, du),
+            -jnp.einsum("kij,ij->k", pen.share_v, dv),
+        ],
+        axis=1,
+    )
+    u = u.at[pen.box_u.i0 : pen.box_u.i1, pen.box_u.j0 : pen.box_u.j1].add(du)
+    v = v.at[pen.box_v.i0 : pen.box_v.i1, pen.box_v.j0 : pen.box_v.j1].add(dv)
+    return u, v, removed
+
+
+def pressure_force(pen: Penalisation, p, h):
+    """Pressure force on each body, ``-oint p n ds = int p grad(chi) dV``: ``(n_bodies,
+    2)``.
+
+    This is the pressure-only force the paper's published code observed.
+    """
+    if pen is None:
+        return jnp.zeros((0, 2), p.dtype)
+    pc = _cut(p, pen.box_p)
+    fx = jnp.einsum("kij,ij->k", pen.grad_x, pc)
+    fy = jnp.einsum("kij,ij->k", pen.grad_y, pc)
+    return jnp.stack([fx, fy], axis=1) * h**2

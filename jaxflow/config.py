@@ -1,0 +1,176 @@
+"""Frozen, dimensionless flow configurations and the paper's presets.
+
+Units: D (main cylinder diameter), U (free stream), D/U. Facts from Fan et al. (2020),
+Table 1, and their published Lily-Pad client (see ``shared/DESIGN.md``):
+24 cells per D, a 16 D x 8 D domain, main cylinder centred 4 D behind the inlet, control
+cylinders of d/D = 0.125 at +-60 degrees from the rear axis, Re 500, dt = 0.0075 D/U.
+The paper states a gap g/D = 0.025; the published code used g/D = 0.2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from jaxflow.bodies import Circle, check_layout
+from jaxflow.grid import Grid
+
+#: Largest Courant number ``max speed * dt / h`` the Heun + QUICK step is allowed.
+CFL_LIMIT = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowConfig:
+    """Everything that fixes a flow's shapes and constants (hashable, so usable as a
+    key).
+
+    ``max_rotation`` is the largest |rotation rate| (surface speed / U) any body will be
+    asked for; the time step is checked against it.
+    """
+
+    bodies: tuple[Circle, ...]
+    cells_per_d: int = 24
+    length: float = 16.0
+    height: float = 8.0
+    re: float = 500.0
+    dt: float = 0.0075
+    max_rotation: float = 5.0
+    mask_width: float = 1.0  # smoothing half-width, in cells
+    eta: float | None = None  # Brinkman permeability; None: the eta -> 0 limit
+    kappa: float = 0.5  # QUICK (1/2); Lily-Pad's scheme is 1/3
+    limiter: bool = True  # TVD bound on the face values
+    dtype: str = "float32"
+    u_in: float = 1.0  # inflow speed in U (0 gives fluid at rest, for tests)
+    name: str = "custom"
+
+    def __post_init__(self):
+        if not (
+            isinstance(self.re, (int, float)) and math.isfinite(self.re) and self.re > 0
+        ):
+            raise ValueError(
+                f"FlowConfig.re must be positive and finite, got {self.re!r}"
+            )
+        if not (
+            isinstance(self.cells_per_d, (int, np.integer)) and self.cells_per_d > 0
+        ):
+            raise ValueError(
+                "FlowConfig.cells_per_d must be a positive integer, got "
+                f"{self.cells_per_d!r}"
+            )
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"FlowConfig.dt must be positive, got {self.dt!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(
+                f"FlowConfig.dtype must be 'float32' or 'float64', got {self.dtype!r}"
+            )
+        if self.eta is not None and not self.eta > 0:
+            raise ValueError(
+                f"FlowConfig.eta must be positive or None, got {self.eta!r}"
+            )
+        if self.max_rotation < 0:
+            raise ValueError(
+                f"FlowConfig.max_rotation must be >= 0, got {self.max_rotation}"
+            )
+        grid = self.grid  # validates the domain
+        if grid.nx % 2 or grid.ny % 2:
+            raise ValueError(
+                f"the grid must have even nx and ny for the fast pressure solve, got "
+                f"{grid.nx} x {grid.ny} (length, height or cells_per_d)"
+            )
+        check_layout(self.bodies, self.length, self.height, self.width)
+        limit = self.max_stable_dt
+        if self.dt > limit:
+            raise ValueError(
+                f"FlowConfig.dt = {self.dt:g} is above the stability limit "
+                f"{limit:.4g} for max_rotation = {self.max_rotation:g} at "
+                f"{self.cells_per_d} cells per D (Courant number <= {CFL_LIMIT} and "
+                "the explicit viscous limit h^2 Re / 4)"
+            )
+
+    @property
+    def grid(self) -> Grid:
+        return Grid.from_domain(self.length, self.height, self.cells_per_d)
+
+    @property
+    def h(self) -> float:
+        return 1.0 / self.cells_per_d
+
+    @property
+    def width(self) -> float:
+        """Smoothing half-width of the masks, in D."""
+        return self.mask_width * self.h
+
+    @property
+    def nu(self) -> float:
+        return 1.0 / self.re
+
+    @property
+    def max_stable_dt(self) -> float:
+        # The fastest fluid is near a spinning body (its surface speed) or about 1.5 U
+        # where the free stream accelerates around the main cylinder.
+        speed = max(1.5, self.max_rotation)
+        return min(CFL_LIMIT * self.h / speed, self.h**2 * self.re / 4)
+
+    def replace(self, **changes) -> FlowConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["bodies"] = [dataclasses.asdict(b) for b in self.bodies]
+        return d
+
+
+def three_cylinders(
+    gap: float,
+    *,
+    x0: float = 4.0,
+    y0: float | None = None,
+    height: float = 8.0,
+    small: float = 0.125,
+    angle_deg: float = 60.0,
+):
+    """The main cylinder (D = 1) and two control cylinders behind it (Fan et al., Fig.
+    1).
+
+    Control cylinder 1 sits at -y, cylinder 2 at +y, each ``angle_deg`` from the rear
+    axis,
+    with a surface gap ``gap`` (in D) to the main cylinder.
+    """
+    y0 = 0.5 * height if y0 is None else y0
+    s = 0.5 + gap + 0.5 * small  # centre distance
+    a = math.radians(angle_deg)
+    return (
+        Circle(x0, y0, 1.0, "main"),
+        Circle(x0 + s * math.cos(a), y0 - s * math.sin(a), small, "control1"),
+        Circle(x0 + s * math.cos(a), y0 + s * math.sin(a), small, "control2"),
+    )
+
+
+def paper(**changes) -> FlowConfig:
+    """Table 1 of Fan et al. (2020): g/D = 0.025."""
+    cfg = dict(length=16.0, height=8.0)
+    cfg.update(changes)
+    bodies = three_cylinders(0.025, height=cfg["height"])
+    return FlowConfig(bodies=bodies, name="paper", **cfg)
+
+
+def published_code(**changes) -> FlowConfig:
+    """The paper's published Lily-Pad client: g/D = 0.2 (centre distance 0.7625 D)."""
+    cfg = dict(length=16.0, height=8.0)
+    cfg.update(changes)
+    bodies = three_cylinders(0.2, height=cfg["height"])
+    return FlowConfig(bodies=bodies, name="published_code", **cfg)
+
+
+def single_cylinder(**changes) -> FlowConfig:
+    """One fixed cylinder, for validation against the literature."""
+    cfg = dict(length=30.0, height=20.0, re=100.0, dt=0.01, max_rotation=0.0)
+    cfg.update(changes)
+    x0 = cfg.pop("x0", 10.0)
+    bodies = (Circle(x0, 0.5 * cfg["height"], 1.0, "main"),)
+    return FlowConfig(bodies=bodies, name="single", **cfg)
+
+
+PRESETS = {"paper": paper, "published_code": published_code, "single": single_cylinder}

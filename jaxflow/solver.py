@@ -1,0 +1,213 @@
+"""The time step of the penalised Navier-Stokes equations, and rollouts.
+
+Scheme (Lily-Pad's, Weymouth & Yue 2011 §2, with Brinkman penalisation in place of
+BDIM):
+Heun's predictor-corrector on ``du/dt = R(u) - grad p``, ``R = -div(u u) + nu lap u``,
+
+    predictor:  u1 = P(B(u0 + dt R(u0)))
+    corrector:  u  = P(B((u0 + u1 + dt R(u1)) / 2))
+
+with ``B`` the implicit penalisation (``brinkman.py``) and ``P`` the projection
+(``pressure.py``). Boundaries: uniform inflow, slip walls, a convective outflow
+``du/dt + U du/dx = 0`` whose flux is then corrected to match the inflow exactly (so the
+pressure problem is compatible).
+
+``make_step(config)`` returns ``step(state, rotation) -> (state, forces)``: ``rotation``
+holds one rate per body (surface speed over U, counter-clockwise positive) and may be
+traced.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxflow import advection as advection_schemes
+from jaxflow.brinkman import make_penalisation, penalise, pressure_force
+from jaxflow.config import FlowConfig
+from jaxflow.operators import laplacian_u, laplacian_v, pad_u, pad_v
+from jaxflow.pressure import make_neumann_solver, project
+
+
+class FlowState(NamedTuple):
+    u: jnp.ndarray  # (nx + 1, ny)
+    v: jnp.ndarray  # (nx, ny + 1)
+    p: jnp.ndarray  # (nx, ny), pressure / rho at the end of the step
+    t: jnp.ndarray  # scalar time, D/U
+    n: jnp.ndarray  # scalar int32 step count
+
+
+class Forces(NamedTuple):
+    """Force per unit span on each body, in units of rho U^2 D: ``(n_bodies, 2)`` (x,
+    y).
+
+    ``total`` is the reaction of the penalisation (pressure and friction); ``pressure``
+    is the surface integral of the pressure alone.
+    """
+
+    total: jnp.ndarray
+    pressure: jnp.ndarray
+
+
+def _dtype(config: FlowConfig):
+    if config.dtype == "float64" and not jax.config.read("jax_enable_x64"):
+        raise ValueError(
+            "FlowConfig.dtype = 'float64' needs jax_enable_x64; set "
+            "jax.config.update('jax_enable_x64', True) in the entry point"
+        )
+    return jnp.float64 if config.dtype == "float64" else jnp.float32
+
+
+def _fix_boundaries(u, u_in):
+    # Inflow is Dirichlet; the outflow flux is corrected to the inflow flux so that the
+    # total divergence is zero and the Neumann pressure problem is solvable.
+    u = u.at[0].set(u_in)
+    return u.at[-1].add(u_in - jnp.mean(u[-1]))
+
+
+def make_rhs(config: FlowConfig, advection=None):
+    """``rhs(u, v) -> (du/dt, dv/dt)`` without the pressure gradient."""
+    h, nu, u_in = config.h, config.nu, config.u_in
+    if advection is None:
+        kappa, limit = config.kappa, config.limiter
+
+        def advection(u, v, h):
+            return advection_schemes.quick(u, v, h, kappa, limit)
+
+    def rhs(u, v):
+        cu, cv = advection(u, v, h)
+        ru = cu + nu * laplacian_u(pad_u(u), h)
+        rv = cv + nu * laplacian_v(pad_v(v), h)
+        # Inflow fixed; convective exit condition du/dt + U du/dx = 0 on the outflow
+        # face.
+        ru = ru.at[0].set(0.0).at[-1].set(-u_in * (u[-1] - u[-2]) / h)
+        rv = rv.at[:, 0].set(0.0).at[:, -1].set(0.0)
+        return ru, rv
+
+    return rhs
+
+
+def make_step(config: FlowConfig, *, advection=None, pressure_solver=None):
+    """Build ``step(state, rotation) -> (state, forces)`` for ``config``.
+
+    Keyword arguments swap the numerics: ``advection(u, v, h) -> (cu, cv)`` (default
+    QUICK with a TVD bound) and ``pressure_solver(nx, ny, h, dtype) -> solve`` (default
+    the fast Neumann DCT solve).
+    """
+    dtype = _dtype(config)
+    grid = config.grid
+    h, dt = config.h, config.dt
+    pen = make_penalisation(grid, config.bodies, config.width, dt, config.eta, dtype)
+    solve = (pressure_solver or make_neumann_solver)(grid.nx, grid.ny, h, dtype)
+    rhs = make_rhs(config, advection)
+    n_bodies = len(config.bodies)
+
+    def stage(u, v, rotation):
+        u = _fix_boundaries(u, config.u_in)
+        u, v, removed = penalise(pen, u, v, rotation)
+        u, v, phi = project(u, v, h, solve)
+        return u, v, phi, removed
+
+    def step(state: FlowState, rotation):
+        rotation = jnp.broadcast_to(jnp.asarray(rotation, dtype), (n_bodies,))
+        u0, v0 = state.u, state.v
+        ru, rv = rhs(u0, v0)
+        u1, v1, phi1, m1 = stage(u0 + dt * ru, v0 + dt * rv, rotation)
+        ru, rv = rhs(u1, v1)
+        u2 = 0.5 * (u0 + u1 + dt * ru)
+        v2 = 0.5 * (v0 + v1 + dt * rv)
+        u2, v2, phi2, m2 = stage(u2, v2, rotation)
+        # The corrector carries half of the predictor's penalisation and pressure
+        # impulse.
+        p = (0.5 * phi1 + phi2) / dt
+        total = (0.5 * m1 + m2) * h**2 / dt
+        forces = Forces(total=total, pressure=pressure_force(pen, p, h))
+        new = FlowState(
+            u2, v2, p, state.t + jnp.asarray(dt, state.t.dtype), state.n + 1
+        )
+        return new, forces
+
+    return step
+
+
+def initial_state(config: FlowConfig, perturbation: float = 0.0) -> FlowState:
+    """Impulsive start: uniform stream, bodies at rest, projected to be divergence-free.
+
+    ``perturbation`` adds a small cross-flow bump ``v`` one diameter behind the first
+    body,
+    even in y, which breaks the mirror symmetry so that shedding starts without waiting
+    for round-off.
+    """
+    dtype = _dtype(config)
+    grid = config.grid
+    u = jnp.full((grid.nx + 1, grid.ny), config.u_in, dtype)
+    v = np.zeros((grid.nx, grid.ny + 1))
+    if perturbation:
+        b = config.bodies[0]
+        x, y = grid.v_points()
+        v = perturbation * np.exp(
+            -((x - b.x - b.d) ** 2 + (y - b.y) ** 2) / (0.25 * b.d**2)
+        )
+    v = jnp.asarray(v, dtype)
+    pen = make_penalisation(
+        grid, config.bodies, config.width, config.dt, config.eta, dtype
+    )
+    solve = make_neumann_solver(grid.nx, grid.ny, config.h, dtype)
+    u, v, _ = penalise(pen, u, v, jnp.zeros(len(config.bodies), dtype))
+    u, v, _ = project(u, v, config.h, solve)
+    p = jnp.zeros(grid.shape, dtype)
+    return FlowState(u, v, p, jnp.asarray(0.0, dtype), jnp.asarray(0, jnp.int32))
+
+
+def make_rollout(config: FlowConfig, n_steps: int, *, inner: int = 1, **numerics):
+    """``rollout(state, rotation) -> (state, forces)`` of ``n_steps`` steps at fixed
+    rotation.
+
+    Forces come back for every step, stacked: ``(n_steps, n_bodies, 2)``. With
+    ``inner > 1`` the steps are grouped ``inner`` at a time and each group is wrapped in
+    ``jax.checkpoint``, so that reverse-mode gradients store one state per group (use
+    the
+    solver steps per control action).
+    """
+    if n_steps % inner:
+        raise ValueError(f"n_steps = {n_steps} is not a multiple of inner = {inner}")
+    step = make_step(config, **numerics)
+
+    def group(state, rotation):
+        def body(s, _):
+            return step(s, rotation)
+
+        return jax.lax.scan(body, state, None, length=inner)
+
+    if inner > 1:
+        group = jax.checkpoint(group)
+
+    def rollout(state, rotation):
+        def body(s, _):
+            return group(s, rotation)
+
+        state, forces = jax.lax.scan(body, state, None, length=n_steps // inner)
+        return state, jax.tree.map(
+            lambda f: f.reshape((n_steps,) + f.shape[2:]), forces
+        )
+
+    return rollout
+
+
+class SolverBlowUp(FloatingPointError):
+    """The flow went non-finite; the message names the step and time."""
+
+
+def check_finite(forces: Forces, t0: float, dt: float, n0: int = 0):
+    """Raise :class:`SolverBlowUp` at the first step whose forces are not finite."""
+    f = np.asarray(forces.total)
+    bad = ~np.isfinite(f.reshape(f.shape[0], -1)).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise SolverBlowUp(
+            f"the flow solution blew up (non-finite forces) at step {n0 + k + 1}, "
+            f"t = {t0 + (k + 1) * dt:.4f} D/U; reduce dt or the rotation rates"
+        )

@@ -1,0 +1,176 @@
+"""The solver on tiny grids: known answers, symmetry, invariance, errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxflow.config import FlowConfig, paper, single_cylinder, three_cylinders
+from jaxflow.operators import divergence
+from jaxflow.solver import (
+    Forces,
+    SolverBlowUp,
+    check_finite,
+    initial_state,
+    make_rollout,
+    make_step,
+)
+
+
+def small_three(**kw):
+    """The three-cylinder layout on a coarse grid (12 cells per D, 8 D x 4 D)."""
+    base = dict(cells_per_d=12, length=8.0, height=4.0, re=100.0, dt=0.01)
+    base.update(kw)
+    return FlowConfig(
+        bodies=three_cylinders(0.2, x0=2.5, height=base["height"]), **base
+    )
+
+
+def test_uniform_flow_without_bodies_stays_uniform():
+    cfg = FlowConfig(
+        bodies=(), cells_per_d=8, length=4.0, height=2.0, re=100.0, dt=0.02
+    )
+    state = initial_state(cfg)
+    state, forces = jax.jit(make_rollout(cfg, 50))(state, jnp.zeros(0))
+    assert forces.total.shape == (50, 0, 2)
+    np.testing.assert_allclose(np.asarray(state.u), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.v), 0.0, atol=1e-6)
+
+
+def test_body_at_rest_in_fluid_at_rest_stays_at_rest():
+    cfg = small_three(u_in=0.0)
+    state = initial_state(cfg)
+    state, forces = jax.jit(make_rollout(cfg, 40))(state, jnp.zeros(3))
+    assert float(jnp.abs(state.u).max()) < 1e-6
+    assert float(jnp.abs(state.v).max()) < 1e-6
+    assert float(jnp.abs(forces.total).max()) < 1e-5
+
+
+def test_projected_flow_is_divergence_free_float32():
+    cfg = small_three()
+    state = initial_state(cfg, perturbation=0.1)
+    state, _ = jax.jit(make_rollout(cfg, 30))(state, jnp.array([0.0, -2.0, 2.0]))
+    assert state.u.dtype == jnp.float32
+    assert (
+        float(jnp.abs(divergence(state.u, state.v, cfg.h)).max())
+        <= 1e-5 * cfg.cells_per_d
+    )
+    # the discrete divergence of unit-velocity fields on this grid is O(1/h): relative
+    # 1e-5
+
+
+def test_rotation_drives_flow_around_a_spinning_cylinder():
+    # A counter-clockwise spin in fluid at rest pushes fluid up on the cylinder's +x
+    # side.
+    cfg = small_three(u_in=0.0, max_rotation=1.0)
+    state = initial_state(cfg)
+    state, _ = jax.jit(make_rollout(cfg, 20))(state, jnp.array([1.0, 0.0, 0.0]))
+    b = cfg.bodies[0]
+    i = int(round((b.x + b.r + 0.1) / cfg.h))
+    j = int(round(b.y / cfg.h))
+    assert float(state.v[i, j]) > 0.05
+
+
+def test_mirror_symmetry(x64):
+    """(eps1, eps2) and (-eps2, -eps1): equal Cd, opposite Cl (Fan et al. Fig. 1
+    layout)."""
+    cfg = small_three(dtype="float64", max_rotation=3.0)
+    roll = jax.jit(make_rollout(cfg, 200))
+    s0 = initial_state(cfg)
+    _, fa = roll(s0, jnp.array([0.0, -1.0, 3.0]))
+    _, fb = roll(s0, jnp.array([0.0, -3.0, 1.0]))
+    cd_a, cl_a = np.asarray(fa.total[:, 0, 0]), np.asarray(fa.total[:, 0, 1])
+    cd_b, cl_b = np.asarray(fb.total[:, 0, 0]), np.asarray(fb.total[:, 0, 1])
+    scale = np.abs(cd_a).max()
+    assert np.abs(cl_a).max() > 1e-3 * scale  # the test is not trivially symmetric
+    np.testing.assert_allclose(cd_b, cd_a, rtol=0, atol=1e-4 * scale)
+    np.testing.assert_allclose(cl_b, -cl_a, rtol=0, atol=1e-4 * scale)
+    # and control cylinder 1 mirrors onto 2
+    np.testing.assert_allclose(
+        np.asarray(fb.total[:, 2, 1]), -np.asarray(fa.total[:, 1, 1]), atol=1e-4 * scale
+    )
+
+
+def test_jit_equals_eager(x64):
+    cfg = small_three(dtype="float64")
+    step = make_step(cfg)
+    s = initial_state(cfg, perturbation=0.1)
+    rot = jnp.array([0.0, -1.0, 1.0])
+    eager_s, eager_f = step(s, rot)
+    jit_s, jit_f = jax.jit(step)(s, rot)
+    np.testing.assert_allclose(np.asarray(jit_s.u), np.asarray(eager_s.u), atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(jit_f.total), np.asarray(eager_f.total), atol=1e-10
+    )
+
+
+def test_vmap_over_rotations_equals_loop():
+    cfg = small_three()
+    roll = make_rollout(cfg, 10)
+    s = initial_state(cfg, perturbation=0.1)
+    rots = jnp.array([[0.0, -1.0, 1.0], [0.0, 2.0, 0.5]])
+    batched = jax.jit(jax.vmap(roll, in_axes=(None, 0)))(s, rots)
+    for k in range(2):
+        single = jax.jit(roll)(s, rots[k])
+        np.testing.assert_allclose(
+            np.asarray(batched[1].total[k]),
+            np.asarray(single[1].total),
+            rtol=1e-5,
+            atol=1e-5,
+        )
+
+
+def test_forces_have_drag_on_the_main_cylinder():
+    cfg = small_three()
+    state = initial_state(cfg)
+    _, forces = jax.jit(make_rollout(cfg, 100))(state, jnp.zeros(3))
+    cd_total = 2 * float(forces.total[-1, 0, 0])
+    cd_pressure = 2 * float(forces.pressure[-1, 0, 0])
+    assert 0.5 < cd_total < 3.0
+    assert 0.3 < cd_pressure < cd_total  # friction adds drag on top of the pressure
+
+
+def test_checkpointed_rollout_equals_plain():
+    cfg = small_three()
+    s = initial_state(cfg, perturbation=0.1)
+    rot = jnp.array([0.0, -1.0, 1.0])
+    a = jax.jit(make_rollout(cfg, 16))(s, rot)
+    b = jax.jit(make_rollout(cfg, 16, inner=4))(s, rot)
+    np.testing.assert_array_equal(np.asarray(a[1].total), np.asarray(b[1].total))
+
+
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        (dict(re=0.0), "re"),
+        (dict(re=-5.0), "re"),
+        (dict(cells_per_d=0), "cells_per_d"),
+        (dict(dt=0.02), "dt"),
+        (dict(max_rotation=10.0), "dt"),
+        (dict(dtype="float16"), "dtype"),
+    ],
+)
+def test_bad_configuration_names_the_field(changes, field):
+    with pytest.raises(ValueError, match=field):
+        paper(**changes)
+
+
+def test_body_outside_domain_is_refused():
+    with pytest.raises(ValueError, match="does not fit"):
+        single_cylinder(x0=0.2)
+
+
+def test_overlapping_bodies_are_refused():
+    from jaxflow.bodies import Circle
+
+    with pytest.raises(ValueError, match="overlap"):
+        FlowConfig(bodies=(Circle(4, 4, 1, "a"), Circle(4.9, 4, 1, "b")))
+
+
+def test_blow_up_names_step_and_time():
+    total = np.zeros((10, 3, 2))
+    total[6, 0, 1] = np.nan
+    forces = Forces(total=total, pressure=total)
+    with pytest.raises(SolverBlowUp, match=r"step 17, t = 1\.7000"):
+        check_finite(forces, t0=1.0, dt=0.1, n0=10)
+    check_finite(Forces(np.zeros((4, 1, 2)), np.zeros((4, 1, 2))), 0.0, 0.1)
