@@ -1,0 +1,130 @@
+"""Checkpoint: exact round trips, atomic writes, bit-identical resume."""
+
+import os
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents import buffer as replay
+from agents import checkpoint
+from agents.td3 import TD3Config, TD3Params, make_td3
+
+CFG = TD3Config(obs_dim=2, action_dim=1, hidden=(16, 16), batch_size=32, capacity=100)
+TD3 = make_td3(CFG)
+HP = TD3Params(learning_rate=1e-3)
+T = 20  # steps per probe episode
+
+
+@jax.jit
+def _collect(state, buf, key):
+    """One episode of a linear probe system s' = 0.9 s + 0.1 a, r = -|s'|^2."""
+    k_reset, k_steps = jax.random.split(key)
+
+    def step(obs, k):
+        a = TD3.explore(state, obs, k, HP)
+        nxt = 0.9 * obs + 0.1 * a
+        return nxt, (obs, a, -jnp.sum(nxt**2), nxt)
+
+    obs0 = jax.random.normal(k_reset, (CFG.obs_dim,))
+    _, (obs, act, rew, nxt) = jax.lax.scan(step, obs0, jax.random.split(k_steps, T))
+    last = jnp.arange(T) == T - 1
+    batch = replay.Transition(obs, act, rew, nxt, jnp.zeros(T, bool), last)
+    return replay.add(buf, batch)
+
+
+_update = jax.jit(TD3.update, static_argnames="n_updates")
+
+
+def _run(carry, episodes):
+    """Host loop: collect, then train once the buffer holds a batch (the gate)."""
+    for _ in range(episodes):
+        state, buf, key, episode = carry
+        key, k_collect, k_update = jax.random.split(key, 3)
+        buf = _collect(state, buf, k_collect)
+        if CFG.ready(buf.size):
+            state, _ = _update(state, buf, k_update, 10, HP)
+        carry = (state, buf, key, episode + 1)
+    return carry
+
+
+def _fresh(seed=0):
+    key = jax.random.PRNGKey(seed)
+    return (TD3.init(key), replay.init(CFG.capacity, 2, 1), key, 0)
+
+
+def test_roundtrip_is_exact_and_typed_keys_survive(tmp_path):
+    state, buf, _, _ = _fresh()
+    buf = _collect(state, buf, jax.random.PRNGKey(3))
+    tree = {
+        "agent": state,
+        "buffer": buf,
+        "raw_key": jax.random.PRNGKey(5),
+        "typed_key": jax.random.key(7),
+        "episode": 12,
+        "params": HP,
+    }
+    checkpoint.save(tmp_path, tree, metadata={"episode": 12})
+    template = {
+        "agent": TD3.init(jax.random.PRNGKey(99)),
+        "buffer": replay.init(CFG.capacity, 2, 1),
+        "raw_key": jax.random.PRNGKey(0),
+        "typed_key": jax.random.key(0),
+        "episode": 0,
+        "params": TD3Params(),
+    }
+    back = checkpoint.restore(tmp_path, template)
+    assert back["episode"] == 12 and isinstance(back["episode"], int)
+    np.testing.assert_array_equal(
+        jax.random.key_data(back["typed_key"]), jax.random.key_data(tree["typed_key"])
+    )
+    # Same random stream from the restored typed key.
+    np.testing.assert_array_equal(
+        jax.random.normal(back["typed_key"], (3,)),
+        jax.random.normal(tree["typed_key"], (3,)),
+    )
+    del back["typed_key"], tree["typed_key"]
+    chex.assert_trees_all_equal(back, tree, strict=False)
+    assert checkpoint.read_metadata(tmp_path) == {"episode": 12}
+
+
+def test_write_is_atomic_and_leaves_no_temp_files(tmp_path, monkeypatch):
+    checkpoint.save(tmp_path, {"x": jnp.arange(3)})
+    checkpoint.save(tmp_path, {"x": jnp.arange(3) + 10})  # overwrite
+    assert sorted(os.listdir(tmp_path)) == [checkpoint.FILENAME]
+
+    # A crash before the rename leaves the previous checkpoint intact.
+    def boom(*_):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(checkpoint.os, "replace", boom)
+    with pytest.raises(OSError):
+        checkpoint.save(tmp_path, {"x": jnp.arange(3) - 5})
+    monkeypatch.undo()
+    back = checkpoint.restore(tmp_path, {"x": jnp.zeros(3, jnp.int32)})
+    np.testing.assert_array_equal(back["x"], [10, 11, 12])
+
+
+def test_restore_rejects_mismatch(tmp_path):
+    checkpoint.save(tmp_path, {"x": jnp.zeros(3)})
+    with pytest.raises(ValueError):
+        checkpoint.restore(tmp_path, {"x": jnp.zeros(4)})
+    with pytest.raises(ValueError):
+        checkpoint.restore(tmp_path, {"y": jnp.zeros(3)})
+    with pytest.raises(FileNotFoundError):
+        checkpoint.restore(tmp_path / "missing", {"x": jnp.zeros(3)})
+
+
+def test_resume_is_bit_identical(tmp_path):
+    straight = _run(_fresh(), 6)
+    half = _run(_fresh(), 3)
+    checkpoint.save(tmp_path, half)
+    resumed = _run(checkpoint.restore(tmp_path, _fresh(seed=123)), 3)
+    assert resumed[3] == straight[3] == 6
+    # Every parameter, moment, buffer slot, key and counter matches exactly.
+    chex.assert_trees_all_equal(resumed, straight)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (64, 2))
+    np.testing.assert_array_equal(TD3.act(resumed[0], obs), TD3.act(straight[0], obs))
+    assert int(straight[0].step) == 50  # gated: updates from episode 2 (40 >= 32)
