@@ -3,8 +3,8 @@
     python -m experiments.simulate --preset paper --t-end 100 --average-from 60 \\
         --eps1 -2.5 --eps2 2.5 --json out.json --plot vorticity.png
 
-Fan et al. (2020): rotation rates eps = omega d / (2U), positive counter-clockwise;
-control cylinder 1 at -y, 2 at +y.
+Fan et al. (2020): rotation rates eps = omega d / (2U), positive counter-clockwise
+with y up; control cylinder 1 is the upper one (+y), 2 the lower one.
 """
 
 from __future__ import annotations
@@ -56,8 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dt", type=float, default=None, help="time step in D/U")
     p.add_argument("--main-rotation", type=float, default=0.0)
-    p.add_argument("--eps1", type=float, default=0.0, help="control cylinder 1 (-y)")
-    p.add_argument("--eps2", type=float, default=0.0, help="control cylinder 2 (+y)")
+    p.add_argument(
+        "--eps1", type=float, default=0.0, help="control cylinder 1 (upper, +y)"
+    )
+    p.add_argument(
+        "--eps2", type=float, default=0.0, help="control cylinder 2 (lower, -y)"
+    )
     p.add_argument("--t-end", type=float, default=100.0)
     p.add_argument("--average-from", type=float, default=60.0)
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")

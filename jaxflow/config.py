@@ -131,20 +131,25 @@ def three_cylinders(
     small: float = 0.125,
     angle_deg: float = 60.0,
 ):
-    """The main cylinder (D = 1) and two control cylinders behind it (Fan et al., Fig.
-    1).
+    """The main cylinder (D = 1) and two control cylinders behind it (Fan et al.,
+    Fig. 1).
 
-    Control cylinder 1 sits at -y, cylinder 2 at +y, each ``angle_deg`` from the rear
-    axis,
-    with a surface gap ``gap`` (in D) to the main cylinder.
+    Each control cylinder sits ``angle_deg`` from the rear axis with a surface gap
+    ``gap`` (in D) to the main cylinder. Control cylinder 1 is the upper one (+y, y
+    pointing up) and cylinder 2 the lower one, so that the paper's finding holds as
+    stated: the drag is lowest with eps1 at full speed clockwise (eps1 < 0) and eps2
+    counter-clockwise (eps2 > 0), i.e. with each control cylinder's outer surface moving
+    downstream along the main cylinder's separating shear layer (Fan et al. 2020 §3.1;
+    Schulmeister et al. 2017). The published Lily-Pad client puts cylinder 1 at "-y" in
+    Lily-Pad's screen coordinates, whose y axis points down: the same, upper, cylinder.
     """
     y0 = 0.5 * height if y0 is None else y0
     s = 0.5 + gap + 0.5 * small  # centre distance
     a = math.radians(angle_deg)
     return (
         Circle(x0, y0, 1.0, "main"),
-        Circle(x0 + s * math.cos(a), y0 - s * math.sin(a), small, "control1"),
-        Circle(x0 + s * math.cos(a), y0 + s * math.sin(a), small, "control2"),
+        Circle(x0 + s * math.cos(a), y0 + s * math.sin(a), small, "control1"),
+        Circle(x0 + s * math.cos(a), y0 - s * math.sin(a), small, "control2"),
     )
 
 
