@@ -97,7 +97,7 @@ def make_config(args):
         changes["dt"] = args.dt
     changes["dtype"] = args.dtype
     rates = [args.main_rotation] + ([] if args.single else [args.eps1, args.eps2])
-    changes["max_rotation"] = max(5.0, *(abs(r) for r in rates))
+    changes["max_rotation"] = max(abs(r) for r in rates)
     base = (paper if args.preset == "paper" else published_code)(**changes)
     if args.single or args.x0 is not None:
         x0 = 4.0 if args.x0 is None else args.x0
@@ -165,6 +165,12 @@ def main(argv=None) -> dict:
     for label, parts in (("total", totals), ("pressure", pressures)):
         cd, cl = coefficients(np.concatenate(parts)[first:])
         result["bodies"][label] = summarise(cd, cl, config.dt, names)
+    if args.single:
+        from jaxflow.diagnostics import recirculation_length
+
+        result["recirculation_length"] = recirculation_length(
+            state.u, config.grid, config.bodies[0]
+        )
     shown = result["bodies"][args.force]
     print(
         f"{'body':>10} {'Cd mean':>9} {'Cl mean':>9} {'Cl amp':>8} {'St':>7}"
@@ -180,6 +186,8 @@ def main(argv=None) -> dict:
         f"{n_steps} steps in {wall:.1f} s ({n_steps / wall:.0f} steps/s, "
         "compile included)"
     )
+    if "recirculation_length" in result:
+        print(f"recirculation length {result['recirculation_length']:.3f} D")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))

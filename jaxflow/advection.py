@@ -27,32 +27,37 @@ import jax.numpy as jnp
 from jaxflow.operators import pad_u, pad_v
 
 
-def _median(a, b, c):
-    return jnp.maximum(jnp.minimum(a, b), jnp.minimum(jnp.maximum(a, b), c))
-
-
 def bounded_face_value(w, c, d, kappa=0.5, limit=True):
     """QUICK face value from (far-upwind, upwind, downwind), kept inside the TVD region.
 
-    Like every TVD scheme it is first order at smooth extrema; ``limit=False`` gives the
+    With ``D = d - c`` and ``E = c - w`` the bound reads ``q = c + minmod(x, D, E)``,
+    ``x = (1 + kappa)/4 D + (1 - kappa)/4 E`` the QUICK increment: the increment is cut
+    to the smaller of the two slopes, and to zero at an extremum (``D E <= 0``). Like
+    every TVD scheme it is first order at smooth extrema; ``limit=False`` gives the
     plain (second-order, unbounded) kappa scheme.
     """
-    high = c + 0.25 * (1 + kappa) * (d - c) + 0.25 * (1 - kappa) * (c - w)
+    down = d - c
+    up = c - w
+    x = 0.25 * (1 + kappa) * down + 0.25 * (1 - kappa) * up
     if not limit:
-        return high
-    bound = _median(c, d, 2 * c - w)
-    return _median(high, c, bound)
+        return c + x
+    lo = jnp.minimum(jnp.maximum(down, up), 0.0)
+    hi = jnp.maximum(jnp.minimum(down, up), 0.0)
+    return c + jnp.minimum(jnp.maximum(x, lo), hi)
 
 
 def upwind_flux(vel, m2, m1, p1, p2, kappa=0.5, limit=True):
     """Flux ``vel * q`` through a face between the values ``m1`` (behind) and ``p1``.
 
     ``m2`` and ``p2`` are the next values out on each side; the upwind side is picked by
-    the sign of the advecting velocity ``vel``.
+    the sign of the advecting velocity ``vel`` before the (costly) limiter, so it runs
+    once per face.
     """
-    q_pos = bounded_face_value(m2, m1, p1, kappa, limit)
-    q_neg = bounded_face_value(p2, p1, m1, kappa, limit)
-    return vel * jnp.where(vel > 0, q_pos, q_neg)
+    pos = vel > 0
+    w = jnp.where(pos, m2, p2)
+    c = jnp.where(pos, m1, p1)
+    d = jnp.where(pos, p1, m1)
+    return vel * bounded_face_value(w, c, d, kappa, limit)
 
 
 def quick(u, v, h, kappa=0.5, limit=True):

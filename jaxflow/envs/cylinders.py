@@ -1,0 +1,274 @@
+"""The paper's flow-control task as a pure, vmappable, gymnax-style environment.
+
+Fan et al. (2020), Table 1 and §2: from the developed wake at t = 80 D/U, every action
+``a in [-1, 1]^2`` sets the control cylinders' rotation rates ``eps = a eps_max``
+(eps_max = 5), the flow advances 16 solver steps (0.12 D/U), and the agent observes the
+main cylinder's drag and lift coefficients averaged over those steps. The episode is
+truncated (not terminated) at t = 130, after 417 actions.
+
+API (gymnax 1.0): ``reset(key, params) -> (obs, state)`` and
+``step(key, state, action, params) -> (obs, state, reward, terminated, truncated,
+info)``. ``EnvParams`` are traced (vmappable, differentiable); ``CylinderTask`` fixes
+shapes and loop lengths. ``step`` does not reset by itself: the flow episodes are long
+and the caller decides (the truncated transition bootstraps, see ``agents``).
+
+Rewards (Fan et al. §3, computed from the observation after the action):
+
+* drag tasks: ``r = -sgn(Cd) Cd^2 - w Cl^2`` (case I/II: w = 0.1, case III: w = 0);
+* power task: ``r = eta = (Cd0 - Cd) - C_f (pi d / D)(|eps1|^3 + |eps2|^3)``.
+
+``power_weight`` blends the two (0: drag, 1: power), so both can sit in one vmap.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxflow.config import FlowConfig, paper
+from jaxflow.solver import FlowState, make_step
+
+
+@dataclasses.dataclass(frozen=True)
+class CylinderTask:
+    """Shape-fixing settings of the task (static, hashable)."""
+
+    flow: FlowConfig = dataclasses.field(default_factory=paper)
+    steps_per_action: int = 16
+    t_start: float = 80.0
+    t_end: float = 130.0
+    force: str = "total"  # "pressure": the published code's pressure-only forces
+    obs_order: str = "cd_cl"  # "cl_cd": the order the published code sends
+    one_action: bool = False  # power task: one action a, eps2 = a eps_max = -eps1
+
+    def __post_init__(self):
+        if not (isinstance(self.steps_per_action, int) and self.steps_per_action >= 1):
+            raise ValueError(
+                "CylinderTask.steps_per_action must be a positive integer, got "
+                f"{self.steps_per_action!r}"
+            )
+        if not self.t_end > self.t_start >= 0:
+            raise ValueError(
+                f"CylinderTask needs 0 <= t_start < t_end, got {self.t_start}, "
+                f"{self.t_end}"
+            )
+        if self.force not in ("total", "pressure"):
+            raise ValueError(
+                f"CylinderTask.force must be 'total' or 'pressure', got {self.force!r}"
+            )
+        if self.obs_order not in ("cd_cl", "cl_cd"):
+            raise ValueError(
+                f"CylinderTask.obs_order must be 'cd_cl' or 'cl_cd', "
+                f"got {self.obs_order!r}"
+            )
+        if len(self.flow.bodies) != 3:
+            raise ValueError(
+                "CylinderTask.flow must hold the main and two control "
+                f"cylinders, got {len(self.flow.bodies)} bodies"
+            )
+
+    @property
+    def action_dt(self) -> float:
+        return self.steps_per_action * self.flow.dt
+
+    @property
+    def n_actions(self) -> int:
+        """Actions per episode, ``ceil((t_end - t_start) / action_dt)``: 417 in the
+        paper."""
+        return math.ceil((self.t_end - self.t_start) / self.action_dt - 1e-9)
+
+    @property
+    def action_dim(self) -> int:
+        return 1 if self.one_action else 2
+
+    def replace(self, **changes) -> CylinderTask:
+        return dataclasses.replace(self, **changes)
+
+
+class EnvParams(NamedTuple):
+    """Traced parameters of the task (each can be vmapped or differentiated)."""
+
+    eps_max: float = 5.0
+    cl_weight: float = 0.1
+    power_weight: float = 0.0
+    cd0: float = 0.0  # the uncontrolled mean Cd; 0 reproduces the published code's eta
+    c_f: float = 0.0097
+    d_ratio: float = 0.125
+    obs_noise: float = 0.0  # std of Gaussian sensor noise added to (Cd, Cl)
+
+
+class EnvState(NamedTuple):
+    flow: FlowState
+    k: jnp.ndarray  # actions taken in this episode
+
+
+class Box(NamedTuple):
+    """A box space, shaped like gymnax's ``spaces.Box``."""
+
+    low: Any
+    high: Any
+    shape: tuple
+    dtype: Any
+
+    def sample(self, key):
+        return jax.random.uniform(key, self.shape, self.dtype, self.low, self.high)
+
+    def contains(self, x) -> jnp.ndarray:
+        x = jnp.asarray(x)
+        return jnp.all((x >= self.low) & (x <= self.high))
+
+
+class CylinderEnv:
+    """The three-cylinder drag / power task. Build with :func:`make_cylinder_env`."""
+
+    def __init__(self, task: CylinderTask, wake: FlowState, wake_obs):
+        self.task = task
+        self.wake = wake
+        self.wake_coefficients = jnp.asarray(wake_obs, wake.u.dtype)  # (cd, cl)
+        self._flow_step = make_step(task.flow)
+
+    # -- gymnax-style interface ------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return f"Cylinders-{self.task.flow.name}"
+
+    @property
+    def default_params(self) -> EnvParams:
+        return EnvParams(eps_max=min(5.0, self.task.flow.max_rotation))
+
+    @property
+    def num_actions(self) -> int:
+        return self.task.action_dim
+
+    def action_space(self, params=None) -> Box:
+        return Box(-1.0, 1.0, (self.task.action_dim,), jnp.float32)
+
+    def observation_space(self, params=None) -> Box:
+        return Box(-jnp.inf, jnp.inf, (2,), jnp.float32)
+
+    def reset(self, key, params: EnvParams | None = None):
+        params = self.default_params if params is None else params
+        state = EnvState(flow=self.wake, k=jnp.asarray(0, jnp.int32))
+        return self._observe(key, self.wake_coefficients, params), state
+
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        params = self.default_params if params is None else params
+        dtype = state.flow.u.dtype
+        action, n_clipped = sanitise_action(action, self.task.action_dim, dtype)
+        eps = self.rotation_rates(action, params)
+        rotation = jnp.concatenate([jnp.zeros(1, dtype), eps])
+
+        def body(flow, _):
+            flow, forces = self._flow_step(flow, rotation)
+            f = forces.total if self.task.force == "total" else forces.pressure
+            return flow, f[0]
+
+        flow, f = jax.lax.scan(
+            body, state.flow, None, length=self.task.steps_per_action
+        )
+        coeffs = 2.0 * jnp.mean(f, axis=0)  # (Cd, Cl) of the main cylinder
+        blew_up = ~jnp.all(jnp.isfinite(coeffs))
+        # A blow-up ends the episode with a flag: no NaN reaches the agent.
+        coeffs = jnp.where(blew_up, 0.0, coeffs)
+        obs = self._observe(key, coeffs, params)
+        reward = jnp.where(blew_up, 0.0, self.reward_from_obs(obs, eps, params))
+        k = state.k + 1
+        truncated = k >= self.task.n_actions
+        info = {
+            "cd": coeffs[0],
+            "cl": coeffs[1],
+            "eps": eps,
+            "n_clipped": n_clipped,
+            "blew_up": blew_up,
+            "t": flow.t,
+        }
+        return obs, EnvState(flow, k), reward, blew_up, truncated & ~blew_up, info
+
+    # -- pieces --------------------------------------------------------------------
+    def rotation_rates(self, action, params: EnvParams):
+        """``(eps1, eps2)`` from a sanitised action; eps_max is capped at the rate the
+        flow configuration's time step was checked for (``FlowConfig.max_rotation``)."""
+        eps_max = jnp.minimum(params.eps_max, self.task.flow.max_rotation)
+        if self.task.one_action:
+            e2 = action[0] * eps_max
+            return jnp.stack([-e2, e2])
+        return action * eps_max
+
+    def _observe(self, key, coeffs, params):
+        noise = params.obs_noise * jax.random.normal(key, (2,), coeffs.dtype)
+        obs = coeffs + noise
+        return obs[::-1] if self.task.obs_order == "cl_cd" else obs
+
+    def coefficients_from_obs(self, obs):
+        """``(cd, cl)`` from an observation in the task's order."""
+        if self.task.obs_order == "cl_cd":
+            return obs[1], obs[0]
+        return obs[0], obs[1]
+
+    def reward_from_obs(self, obs, eps, params: EnvParams):
+        cd, cl = self.coefficients_from_obs(obs)
+        return reward(cd, cl, eps, params)
+
+
+def reward(cd, cl, eps, params: EnvParams):
+    """The paper's rewards (Fan et al. 2020, eqs. for cases I-III and eta), blended by
+    ``params.power_weight``."""
+    drag = -jnp.sign(cd) * cd**2 - params.cl_weight * cl**2
+    friction = params.c_f * jnp.pi * params.d_ratio * jnp.sum(jnp.abs(eps) ** 3)
+    eta = (params.cd0 - cd) - friction
+    return (1.0 - params.power_weight) * drag + params.power_weight * eta
+
+
+def sanitise_action(action, dim: int, dtype):
+    """Replace non-finite entries by 0 and clip to [-1, 1]; count what was changed."""
+    a = jnp.asarray(action, dtype).reshape((dim,))
+    finite = jnp.isfinite(a)
+    bad = ~finite | (jnp.abs(a) > 1)
+    a = jnp.clip(jnp.where(finite, a, 0.0), -1.0, 1.0)
+    return a, jnp.sum(bad).astype(jnp.int32)
+
+
+def prepare_wake(task: CylinderTask, *, progress: bool = True, directory=None):
+    """The developed wake at ``t_start`` and the coefficients of its last interval.
+
+    The flow up to ``t_start - action_dt`` comes from the on-disk cache
+    (``jaxflow.wake``); the last interval is run here, uncontrolled, to give the first
+    observation.
+    """
+    from jaxflow.solver import make_rollout
+    from jaxflow.wake import developed_wake
+
+    t_before = task.t_start - task.action_dt
+    state = developed_wake(task.flow, t_before, progress=progress, directory=directory)
+    roll = jax.jit(make_rollout(task.flow, task.steps_per_action))
+    state, forces = roll(state, jnp.zeros(3, state.u.dtype))
+    f = forces.total if task.force == "total" else forces.pressure
+    coeffs = 2.0 * np.asarray(f[:, 0]).mean(axis=0)
+    return state, coeffs
+
+
+def make_cylinder_env(
+    task: CylinderTask | None = None, *, progress: bool = True, directory=None
+) -> CylinderEnv:
+    """The task's environment, with its developed wake computed or loaded from cache."""
+    task = CylinderTask() if task is None else task
+    wake, coeffs = prepare_wake(task, progress=progress, directory=directory)
+    return CylinderEnv(task, wake, coeffs)
+
+
+def check_info(info) -> None:
+    """Host-side: raise if any environment in ``info`` blew up (an error, not a NaN)."""
+    from jaxflow.solver import SolverBlowUp
+
+    blew = np.asarray(info["blew_up"])
+    if blew.any():
+        t = np.asarray(info["t"])
+        raise SolverBlowUp(
+            f"the flow solution blew up in {int(blew.sum())} environment step(s); "
+            f"first at t = {float(t[blew].min()):.4f} D/U"
+        )

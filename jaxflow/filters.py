@@ -1,0 +1,62 @@
+"""A scalar random-walk Kalman filter, as the paper's code uses on the measured forces.
+
+Model (Fan et al. 2020 §2.3; Kalman 1960): the true value follows a random walk
+``x_k = x_{k-1} + w``, ``w ~ N(0, Q)``, and is measured as ``z_k = x_k + v``,
+``v ~ N(0, R)``. One step:
+
+    predict:  P- = P + Q
+    gain:     K  = P- / (P- + R)
+    update:   x  = x + K (z - x),   P = (1 - K) P-
+
+The published code filters each force channel with this model, sharing one variance (so
+one gain) between them: Q = 0.25, R = 11, x0 = 0, P0 = 1, reset every episode. Its gain
+tends to ``K* = M / (M + R)``, ``M = (Q + sqrt(Q^2 + 4 Q R)) / 2`` (0.1398 for those
+constants), see :func:`steady_gain`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+
+class KalmanParams(NamedTuple):
+    """Traced constants (vmappable). ``enabled = 0`` passes the measurement through."""
+
+    q: float = 0.25
+    r: float = 11.0
+    x0: float = 0.0
+    p0: float = 1.0
+    enabled: float = 1.0
+
+
+class KalmanState(NamedTuple):
+    x: jnp.ndarray  # (n_channels,) estimates
+    p: jnp.ndarray  # scalar variance shared by the channels
+
+
+def init(params: KalmanParams, n_channels: int = 2, dtype=jnp.float32) -> KalmanState:
+    """A fresh filter (start of an episode)."""
+    x = jnp.full((n_channels,), params.x0, dtype)
+    return KalmanState(x=x, p=jnp.asarray(params.p0, dtype))
+
+
+def update(state: KalmanState, z, params: KalmanParams):
+    """Fold in one measurement ``z``; returns ``(state, output)``.
+
+    ``output`` is the estimate, or ``z`` itself when ``params.enabled`` is 0.
+    """
+    z = jnp.asarray(z, state.x.dtype)
+    prior = state.p + params.q
+    gain = prior / (prior + params.r)
+    x = state.x + gain * (z - state.x)
+    new = KalmanState(x=x, p=(1 - gain) * prior)
+    out = jnp.where(jnp.asarray(params.enabled) > 0, x, z)
+    return new, out
+
+
+def steady_gain(q: float = 0.25, r: float = 11.0) -> float:
+    """The gain the filter converges to (the positive root of the Riccati equation)."""
+    m = 0.5 * (q + (q * q + 4 * q * r) ** 0.5)
+    return m / (m + r)
