@@ -85,8 +85,8 @@ class FlowConfig:
             raise ValueError(
                 f"FlowConfig.dt = {self.dt:g} is above the stability limit "
                 f"{limit:.4g} for max_rotation = {self.max_rotation:g} at "
-                f"{self.cells_per_d} cells per D (Courant number <= {CFL_LIMIT} and "
-                "the explicit viscous limit h^2 Re / 4)"
+                f"{self.cells_per_d} cells per D and Re {self.re:g} (advective plus "
+                f"viscous Courant number <= {CFL_LIMIT})"
             )
 
     @property
@@ -108,10 +108,16 @@ class FlowConfig:
 
     @property
     def max_stable_dt(self) -> float:
-        # The fastest fluid is near a spinning body (its surface speed) or about 1.5 U
-        # where the free stream accelerates around the main cylinder.
+        """Largest dt with ``speed dt / h + 4 nu dt / h^2 <= CFL_LIMIT``.
+
+        The fastest fluid is near a spinning body (its surface speed) or about 1.5 U
+        where the stream accelerates around the main cylinder. Advective and viscous
+        numbers add because Heun's stability region narrows along the imaginary axis as
+        the real part grows (measured: Re 40, 24 cells per D, 0.45 + 0.72 blew up
+        within 40 steps, 0.45 + 0.48 did not).
+        """
         speed = max(1.5, self.max_rotation)
-        return min(CFL_LIMIT * self.h / speed, self.h**2 * self.re / 4)
+        return CFL_LIMIT / (speed / self.h + 4 * self.nu / self.h**2)
 
     def replace(self, **changes) -> FlowConfig:
         return dataclasses.replace(self, **changes)

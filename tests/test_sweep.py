@@ -1,0 +1,99 @@
+"""The static sweep on a tiny grid: tables, summary, and resuming after a kill."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from experiments import static_sweep
+
+ARGS = [
+    "--preset",
+    "published_code",
+    "--cells-per-d",
+    "12",
+    "--domain",
+    "8x4",
+    "--n",
+    "3",
+    "--t-start",
+    "0.5",
+    "--t-settle",
+    "0.1",
+    "--t-average",
+    "0.2",
+    "--batch",
+    "4",
+    "--chunk",
+    "10",
+    "--no-progress",
+    "--no-plot",
+]
+
+
+def table(path):
+    with open(path) as f:
+        rows = sorted(
+            csv.DictReader(f), key=lambda r: (float(r["eps1"]), float(r["eps2"]))
+        )
+    return np.array([[float(v) for v in r.values()] for r in rows])
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXFLOW_CACHE", str(tmp_path / "cache"))
+
+
+def test_resumed_sweep_gives_the_same_table(tmp_path, cache, monkeypatch):
+    whole = tmp_path / "whole"
+    summary = static_sweep.main(ARGS + ["--out", str(whole)])
+    full = table(whole / "table.csv")
+    assert full.shape == (9, 8)
+
+    resumed = tmp_path / "resumed"
+    real_append = static_sweep.append_rows
+    calls = []
+
+    def killed_after_first_batch(path, rows):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(1)
+        real_append(path, rows)
+
+    monkeypatch.setattr(static_sweep, "append_rows", killed_after_first_batch)
+    with pytest.raises(KeyboardInterrupt):
+        static_sweep.main(ARGS + ["--out", str(resumed)])
+    assert table(resumed / "table.csv").shape == (4, 8)
+    monkeypatch.setattr(static_sweep, "append_rows", real_append)
+    again = static_sweep.main(ARGS + ["--out", str(resumed)])
+    assert again["points_this_run"] == 5  # the finished four were not redone
+    np.testing.assert_allclose(table(resumed / "table.csv"), full, rtol=1e-6, atol=1e-7)
+    assert again["cd0"] == pytest.approx(summary["cd0"], rel=1e-6)
+
+
+def test_summary_from_a_known_table():
+    rows = []
+    for e1 in (-5.0, 0.0, 5.0):
+        for e2 in (-5.0, 0.0, 5.0):
+            # drag falls along eps1 = -eps2 toward eps2 = 5
+            rows.append(
+                {
+                    "eps1": e1,
+                    "eps2": e2,
+                    "cd_mean": 1.5 + 0.1 * (e1 - e2),
+                    "cl_mean": 0.0,
+                }
+            )
+    s = static_sweep.summarise(rows, 5.0)
+    assert s["cd0"] == pytest.approx(1.5)
+    assert s["best"]["eps1"] == -5.0 and s["best"]["eps2"] == 5.0
+    assert s["best"]["cd"] == pytest.approx(0.5)
+    assert s["eta_curve"]["eps2"] == [0.0, 5.0]
+    friction = 0.0097 * np.pi * 0.125 * 2 * 125
+    assert s["eta_curve"]["eta"][1] == pytest.approx(1.0 - friction)
+
+
+def test_another_configuration_in_the_same_folder_is_refused(tmp_path, cache):
+    static_sweep.main(ARGS + ["--out", str(tmp_path / "s"), "--n", "1"])
+    with pytest.raises(SystemExit, match="another configuration"):
+        static_sweep.main(ARGS + ["--out", str(tmp_path / "s"), "--n", "3"])
