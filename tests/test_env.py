@@ -221,3 +221,22 @@ def test_bad_task_settings_are_refused():
         tiny_task(force="viscous")
     with pytest.raises(ValueError, match="t_start"):
         tiny_task(t_start=2.0, t_end=1.0)
+
+
+def test_gymnasium_wrapper(env):
+    gymnasium = pytest.importorskip("gymnasium")
+    from jaxflow.envs.gym import GymnasiumEnv
+
+    genv = GymnasiumEnv(env, seed=3)
+    assert isinstance(genv, gymnasium.Env)
+    obs, info = genv.reset(seed=3)
+    assert obs.shape == (2,) and obs.dtype == np.float32
+    assert genv.observation_space.contains(obs)
+    total, steps, truncated = 0.0, 0, False
+    while not truncated:
+        obs, r, terminated, truncated, info = genv.step(genv.action_space.sample())
+        assert not terminated and isinstance(r, float)
+        total += r
+        steps += 1
+    assert steps == env.task.n_actions
+    assert np.isfinite(total)

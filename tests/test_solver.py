@@ -174,3 +174,23 @@ def test_blow_up_names_step_and_time():
     with pytest.raises(SolverBlowUp, match=r"step 17, t = 1\.7000"):
         check_finite(forces, t0=1.0, dt=0.1, n0=10)
     check_finite(Forces(np.zeros((4, 1, 2)), np.zeros((4, 1, 2))), 0.0, 0.1)
+
+
+def test_gradient_of_mean_drag_matches_finite_differences(x64):
+    """d(mean Cd)/d(eps1, eps2) through a checkpointed rollout, against central FD."""
+    cfg = small_three(dtype="float64")
+    s0 = initial_state(cfg, perturbation=0.1)
+    s0, _ = jax.jit(make_rollout(cfg, 50))(s0, jnp.zeros(3))
+    roll = make_rollout(cfg, 32, inner=16)
+
+    def mean_cd(eps):
+        _, f = roll(s0, jnp.concatenate([jnp.zeros(1), eps]))
+        return 2 * jnp.mean(f.total[16:, 0, 0])
+
+    e = jnp.array([-1.0, 1.5])
+    grad = np.asarray(jax.jit(jax.grad(mean_cd))(e))
+    f = jax.jit(mean_cd)
+    h = 1e-4
+    fd = np.array([(f(e.at[i].add(h)) - f(e.at[i].add(-h))) / (2 * h) for i in range(2)])
+    assert np.all(np.abs(grad) > 1e-3)
+    np.testing.assert_allclose(grad, fd, rtol=0.02)
