@@ -1,4 +1,4 @@
-"""Benchmarks that measure and print (targets live here and in BENCHMARKS.md, not in tests).
+"""Benchmarks that measure and print (targets live here and in BENCHMARKS.md).
 
 python -m experiments.benchmark solver --json solver.json
 python -m experiments.benchmark td3 --json td3.json
@@ -29,7 +29,7 @@ def machine() -> dict:
 
 
 def best_time(fn, *args, repeats: int = 5) -> float:
-    """Best wall time of ``fn(*args)`` over ``repeats`` calls, after one warm-up call."""
+    """Best wall time of ``fn(*args)`` over ``repeats`` calls, after a warm-up call."""
     import jax
 
     jax.block_until_ready(fn(*args))
@@ -55,6 +55,69 @@ def bare_poisson(nx: int, ny: int):
         return jnp.fft.irfft2(jnp.fft.rfft2(b) * inv, s=(nx, ny))
 
     return solve
+
+
+def time_bare_poisson(nx: int, ny: int, reps: int = 200) -> float:
+    """Seconds per bare periodic solve, ``reps`` of them chained in one ``lax.scan``
+    (no dispatch overhead, the same way the solver's steps run)."""
+    import jax
+    import jax.numpy as jnp
+
+    solve = bare_poisson(nx, ny)
+
+    def chain(b):
+        def body(x, _):
+            return solve(x) + b, None
+
+        return jax.lax.scan(body, b, None, length=reps)[0]
+
+    b = jnp.asarray(np.random.default_rng(0).normal(size=(nx, ny)), jnp.float32)
+    return best_time(jax.jit(chain), b, repeats=3) / reps
+
+
+def bench_env(args) -> dict:
+    """Cost of one environment step against the 16 bare solver steps it runs."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxflow.envs.cylinders import CylinderEnv, CylinderTask
+    from jaxflow.solver import initial_state, make_rollout
+
+    task = CylinderTask()
+    cfg = task.flow
+    wake = initial_state(cfg, perturbation=0.1)
+    env = CylinderEnv(task, wake, np.zeros(2))
+    n_actions = args.actions
+    spa = task.steps_per_action
+    params = env.default_params
+
+    def episode(state, key):
+        def body(s, k):
+            obs, s, r, *_ = env.step(k, s, jnp.array([-0.5, 0.5]), params)
+            return s, r
+
+        return jax.lax.scan(body, state, jax.random.split(key, n_actions))
+
+    _, state = env.reset(jax.random.key(0), params)
+    env_time = best_time(jax.jit(episode), state, jax.random.key(1), args.repeats)
+    roll = jax.jit(make_rollout(cfg, n_actions * spa))
+    rot = jnp.array([0.0, -2.5, 2.5], jnp.float32)
+    bare_time = best_time(roll, wake, rot, args.repeats)
+    result = {
+        "actions": n_actions,
+        "steps_per_action": spa,
+        "env_step_ms": env_time / n_actions * 1e3,
+        "bare_steps_ms": bare_time / n_actions * 1e3,
+        "overhead": env_time / bare_time - 1,
+        "targets": {"overhead <= 5 %": env_time / bare_time - 1 <= 0.05},
+        "machine": machine(),
+    }
+    print(
+        f"environment step (16 solver steps) {result['env_step_ms']:.2f} ms, "
+        f"bare 16 steps {result['bare_steps_ms']:.2f} ms: overhead "
+        f"{100 * result['overhead']:.1f} % (target <= 5 %)"
+    )
+    return result
 
 
 def bench_solver(args) -> dict:
@@ -83,18 +146,7 @@ def bench_solver(args) -> dict:
     batched = jax.jit(jax.vmap(make_rollout(cfg, n)))
     per_env = best_time(batched, states, rots, repeats=args.repeats) / (n * batch)
 
-    solve = jax.jit(bare_poisson(grid.nx, grid.ny))
-    b = jnp.asarray(np.random.default_rng(0).normal(size=grid.shape), jnp.float32)
-    reps = 200
-    jax.block_until_ready(solve(b))
-
-    def many(b):
-        out = b
-        for _ in range(reps):
-            out = solve(b)
-        return out
-
-    bare = best_time(many, b, repeats=3) / reps
+    bare = time_bare_poisson(grid.nx, grid.ny)
     result = {
         "grid": [grid.nx, grid.ny],
         "dtype": cfg.dtype,
@@ -140,6 +192,10 @@ def main(argv=None):
     s.add_argument("--steps", type=int, default=160)
     s.add_argument("--repeats", type=int, default=5)
     s.add_argument("--json", type=pathlib.Path)
+    e = sub.add_parser("env", help="environment step against bare solver steps")
+    e.add_argument("--actions", type=int, default=25)
+    e.add_argument("--repeats", type=int, default=3)
+    e.add_argument("--json", type=pathlib.Path)
     try:
         from experiments import bench_td3
     except ImportError:
@@ -152,6 +208,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.what == "solver":
         result = bench_solver(args)
+    elif args.what == "env":
+        result = bench_env(args)
     else:
         result = bench_td3.run(args)
     if getattr(args, "json", None):
