@@ -19,7 +19,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxflow.config import FlowConfig
-from jaxflow.solver import FlowState, check_finite, initial_state, make_rollout
+from jaxflow.solver import (
+    FlowState,
+    Forces,
+    check_finite,
+    initial_state,
+    make_rollout,
+)
 
 #: Bump when the numerics change, so stale snapshots are not reused.
 SCHEME_VERSION = 1
@@ -98,33 +104,67 @@ def run_from_rest(
     return state
 
 
-def save_state(path, state: FlowState, meta: dict | None = None):
+#: Steps of force history kept with a cached wake (for the first observation).
+HISTORY = 400
+
+
+def save_state(path, state: FlowState, meta: dict | None = None, history=None):
+    """Write ``state`` (and optionally a ``Forces`` history) to ``path`` atomically."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
     os.close(fd)
     arrays = {k: np.asarray(v) for k, v in state._asdict().items()}
+    if history is not None:
+        arrays["history_total"] = np.asarray(history.total)
+        arrays["history_pressure"] = np.asarray(history.pressure)
     np.savez(tmp, meta=json.dumps(meta or {}), **arrays)
     os.replace(tmp, path)
 
 
-def load_state(path, dtype=None) -> FlowState:
+def load_state(path, dtype=None):
+    """``(state, history)`` from :func:`save_state` (``history`` None if not saved)."""
     with np.load(path) as data:
         fields = {k: data[k] for k in FlowState._fields}
+        history = None
+        if "history_total" in data:
+            history = Forces(data["history_total"], data["history_pressure"])
     if dtype is not None:
         for k in ("u", "v", "p", "t"):
             fields[k] = fields[k].astype(dtype)
-    return FlowState(**{k: jnp.asarray(v) for k, v in fields.items()})
+    return FlowState(**{k: jnp.asarray(v) for k, v in fields.items()}), history
 
 
 def developed_wake(
-    config: FlowConfig, t_end: float = 80.0, *, progress: bool = True, directory=None
-) -> FlowState:
-    """The uncontrolled flow at ``t_end``: from the cache, or computed and cached."""
+    config: FlowConfig,
+    t_end: float = 80.0,
+    *,
+    progress: bool = True,
+    directory=None,
+    with_history: bool = False,
+):
+    """The uncontrolled flow at ``t_end``: from the cache, or computed and cached.
+
+    With ``with_history`` returns ``(state, forces)``, the forces of the last
+    ``HISTORY`` steps before ``t_end`` (arrays ``(HISTORY, n_bodies, 2)``).
+    """
     directory = pathlib.Path(directory) if directory else cache_dir()
     path = directory / f"wake-{config.name}-{cache_key(config, t_end)}.npz"
+    state = history = None
     if path.exists():
-        return load_state(path)
-    state = run_from_rest(config, t_end, progress=progress)
-    save_state(path, state, {"config": config.to_dict(), "t_end": t_end})
-    return state
+        state, history = load_state(path)
+    if state is None or (with_history and history is None):
+        kept = []
+
+        def record(forces):
+            kept.append(forces)
+            n = sum(f.total.shape[0] for f in kept)
+            while kept and n - kept[0].total.shape[0] >= HISTORY:
+                n -= kept.pop(0).total.shape[0]
+
+        state = run_from_rest(config, t_end, progress=progress, record=record)
+        history = Forces(
+            *(np.concatenate(parts)[-HISTORY:] for parts in zip(*kept, strict=True))
+        )
+        save_state(path, state, {"config": config.to_dict(), "t_end": t_end}, history)
+    return (state, history) if with_history else state

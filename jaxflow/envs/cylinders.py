@@ -236,19 +236,25 @@ def sanitise_action(action, dim: int, dtype):
 def prepare_wake(task: CylinderTask, *, progress: bool = True, directory=None):
     """The developed wake at ``t_start`` and the coefficients of its last interval.
 
-    The flow up to ``t_start - action_dt`` comes from the on-disk cache
-    (``jaxflow.wake``); the last interval is run here, uncontrolled, to give the first
-    observation.
+    Both come from the on-disk cache (``jaxflow.wake``), computed on first use; the
+    first observation is the mean of the last ``steps_per_action`` steps before
+    ``t_start``.
     """
-    from jaxflow.solver import make_rollout
-    from jaxflow.wake import developed_wake
+    from jaxflow.wake import HISTORY, developed_wake
 
-    t_before = task.t_start - task.action_dt
-    state = developed_wake(task.flow, t_before, progress=progress, directory=directory)
-    roll = jax.jit(make_rollout(task.flow, task.steps_per_action))
-    state, forces = roll(state, jnp.zeros(3, state.u.dtype))
-    f = forces.total if task.force == "total" else forces.pressure
-    coeffs = 2.0 * np.asarray(f[:, 0]).mean(axis=0)
+    if task.steps_per_action > HISTORY:
+        raise ValueError(
+            f"steps_per_action must be <= {HISTORY} to use the cached wake"
+        )
+    state, history = developed_wake(
+        task.flow,
+        task.t_start,
+        progress=progress,
+        directory=directory,
+        with_history=True,
+    )
+    f = history.total if task.force == "total" else history.pressure
+    coeffs = 2.0 * np.asarray(f[-task.steps_per_action :, 0]).mean(axis=0)
     return state, coeffs
 
 
