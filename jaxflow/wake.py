@@ -8,6 +8,7 @@ temporary file and renamed, so an interrupted run never leaves a broken cache en
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -52,6 +53,12 @@ def cache_key(config: FlowConfig, t_end: float) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
 
+@functools.lru_cache(maxsize=16)
+def _jitted_rollout(config: FlowConfig, n: int):
+    # Kept across calls, so chunked runs compile each chunk length once.
+    return jax.jit(make_rollout(config, n))
+
+
 def run_from_rest(
     config: FlowConfig,
     t_end: float,
@@ -77,7 +84,6 @@ def run_from_rest(
     if rotation is None:
         rotation = np.zeros(len(config.bodies))
     rotation = jnp.asarray(rotation, state.u.dtype)
-    rollouts = {}
     bar = tqdm(
         total=n_total,
         initial=n_done,
@@ -89,10 +95,8 @@ def run_from_rest(
     try:
         while n_done < n_total:
             n = min(chunk, n_total - n_done)
-            if n not in rollouts:
-                rollouts[n] = jax.jit(make_rollout(config, n))
             t0 = float(state.t)
-            state, forces = rollouts[n](state, rotation)
+            state, forces = _jitted_rollout(config, n)(state, rotation)
             forces = jax.device_get(forces)
             check_finite(forces, t0, config.dt, n_done)
             if record is not None:
