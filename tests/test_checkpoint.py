@@ -1,5 +1,6 @@
 """Checkpoint: exact round trips, atomic writes, bit-identical resume."""
 
+import json
 import os
 
 import chex
@@ -7,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import serialization
 
 from agents import buffer as replay
 from agents import checkpoint
@@ -128,3 +130,34 @@ def test_resume_is_bit_identical(tmp_path):
     obs = jax.random.normal(jax.random.PRNGKey(1), (64, 2))
     np.testing.assert_array_equal(TD3.act(resumed[0], obs), TD3.act(straight[0], obs))
     assert int(straight[0].step) == 50  # gated: updates from episode 2 (40 >= 32)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("protocol", ["online", "episodic"])
+def test_experiment_resume_is_bit_identical(tmp_path, protocol):
+    """The gymnax experiment stopped after 2 episodes and resumed equals a run that
+    never stopped (agent, buffer, keys, counters, evaluations)."""
+    pytest.importorskip("gymnax")
+    from experiments import td3_gymnax
+
+    common = [
+        "--env", "Pendulum-v1", "--seeds", "2", "--protocol", protocol,
+        "--episodes", "4", "--hidden", "16", "16", "--batch", "32",
+        "--max-steps", "20", "--eval-every", "1", "--eval-episodes", "2",
+        "--updates", "8", "--warmup-episodes", "1", "--no-progress",
+    ]  # fmt: skip
+    straight, parted = tmp_path / "straight", tmp_path / "parted"
+    td3_gymnax.main([*common, "--out", str(straight), "--json", str(straight / "r")])
+    td3_gymnax.main([*common, "--out", str(parted), "--stop-after", "2"])
+    td3_gymnax.main([*common, "--out", str(parted), "--resume", "--json",
+                     str(parted / "r")])  # fmt: skip
+    # The raw saved state dicts, leaf by leaf: every bit of agent, buffer, keys.
+    a, b = (
+        serialization.msgpack_restore((p / checkpoint.FILENAME).read_bytes())
+        for p in (straight, parted)
+    )
+    chex.assert_trees_all_equal(a, b)
+    ja, jb = (json.loads((p / "r").read_text()) for p in (straight, parted))
+    assert ja["eval_return"] == jb["eval_return"]
+    assert ja["train_return"] == jb["train_return"]
+    assert ja["final_eval_per_seed"] == jb["final_eval_per_seed"]
