@@ -120,68 +120,79 @@ def bench_env(args) -> dict:
     return result
 
 
-def bench_solver(args) -> dict:
+def time_solver(cfg, n: int, repeats: int) -> dict:
+    """Compile time, single-flow and vmapped-batch-of-4 step times for ``cfg``."""
     import jax
     import jax.numpy as jnp
 
-    from jaxflow.config import paper
     from jaxflow.solver import initial_state, make_rollout
 
-    cfg = paper()
-    grid = cfg.grid
-    n = args.steps
     state = initial_state(cfg, perturbation=0.1)
     rot = jnp.array([0.0, -2.5, 2.5], jnp.float32)
     rollout = jax.jit(make_rollout(cfg, n))
     t = time.perf_counter()
     compiled = rollout.lower(state, rot).compile()
     compile_s = time.perf_counter() - t
-    # Start from a developed-ish flow, not the impulsive start.
-    state, _ = compiled(state, rot)
-    single = best_time(compiled, state, rot, repeats=args.repeats) / n
-
+    state, _ = compiled(state, rot)  # time a flow that has started, not the impulse
+    single = best_time(compiled, state, rot, repeats=repeats) / n
     batch = 4
     states = jax.tree.map(lambda x: jnp.stack([x] * batch), state)
     rots = jnp.stack([rot * (1 + 0.1 * k) for k in range(batch)])
     batched = jax.jit(jax.vmap(make_rollout(cfg, n)))
-    per_env = best_time(batched, states, rots, repeats=args.repeats) / (n * batch)
+    per_env = best_time(batched, states, rots, repeats=repeats) / (n * batch)
+    return {"compile_s": compile_s, "step_s": single, "batch4_per_env_s": per_env}
 
+
+def bench_solver(args) -> dict:
+    from jaxflow.config import paper
+
+    cfg = paper()
+    grid = cfg.grid
     bare = time_bare_poisson(grid.nx, grid.ny)
     result = {
         "grid": [grid.nx, grid.ny],
         "dtype": cfg.dtype,
-        "steps_timed": n,
-        "compile_s": compile_s,
-        "step_ms": single * 1e3,
-        "steps_per_s": 1.0 / single,
-        "batch4_per_env_step_ms": per_env * 1e3,
-        "batch4_over_single": per_env / single,
+        "steps_timed": args.steps,
         "bare_rfft_poisson_ms": bare * 1e3,
-        "step_over_bare_solve": single / bare,
-        "targets": {
-            "steps_per_s >= 400": 1.0 / single >= 400,
-            "step_over_bare_solve <= 4": single / bare <= 4,
-            "batch4_over_single <= 1.1": per_env / single <= 1.1,
-            "compile_s <= 30": compile_s <= 30,
-        },
+        "schemes": {},
         "machine": machine(),
     }
-    print(f"solver, paper grid {grid.nx} x {grid.ny}, float32")
-    print(f"  compile                 {compile_s:8.2f} s")
     print(
-        f"  one flow                {single * 1e3:8.3f} ms/step  "
-        f"({1 / single:6.0f} steps/s)"
+        f"solver, paper grid {grid.nx} x {grid.ny}, float32; bare rFFT Poisson "
+        f"solve {bare * 1e3:.3f} ms"
     )
-    print(
-        f"  vmapped batch of 4      {per_env * 1e3:8.3f} ms per env-step  "
-        f"({per_env / single:.2f} x single)"
-    )
-    print(
-        f"  bare rFFT Poisson solve {bare * 1e3:8.3f} ms  "
-        f"(step / solve = {single / bare:.2f})"
-    )
-    for k, ok in result["targets"].items():
-        print(f"  target {k:28s} {'met' if ok else 'NOT met'}")
+    for label, projections in (("heun (default)", 2), ("heun, lagged pressure", 1)):
+        m = time_solver(cfg.replace(projections=projections), args.steps, args.repeats)
+        single, per_env = m["step_s"], m["batch4_per_env_s"]
+        r = {
+            "projections": projections,
+            "compile_s": m["compile_s"],
+            "step_ms": single * 1e3,
+            "steps_per_s": 1.0 / single,
+            "batch4_per_env_step_ms": per_env * 1e3,
+            "batch4_over_single": per_env / single,
+            "step_over_bare_solve": single / bare,
+        }
+        r["targets"] = {
+            "steps_per_s >= 400": r["steps_per_s"] >= 400,
+            "step_over_bare_solve <= 4": r["step_over_bare_solve"] <= 4,
+            "batch4_over_single <= 1.1": r["batch4_over_single"] <= 1.1,
+            "compile_s <= 30": r["compile_s"] <= 30,
+        }
+        result["schemes"][label] = r
+        print(f"  {label}: projections per step = {projections}")
+        print(f"    compile               {r['compile_s']:8.2f} s")
+        print(
+            f"    one flow              {r['step_ms']:8.3f} ms/step "
+            f"({r['steps_per_s']:5.0f} steps/s)"
+        )
+        print(
+            f"    vmapped batch of 4    {r['batch4_per_env_step_ms']:8.3f} ms per "
+            f"env-step ({r['batch4_over_single']:.2f} x single)"
+        )
+        print(f"    step / bare solve     {r['step_over_bare_solve']:8.2f}")
+        for k, ok in r["targets"].items():
+            print(f"    target {k:28s} {'met' if ok else 'NOT met'}")
     return result
 
 

@@ -41,6 +41,7 @@ class FlowConfig:
     eta: float | None = None  # Brinkman permeability; None: the eta -> 0 limit
     kappa: float = 0.5  # QUICK (1/2); Lily-Pad's scheme is 1/3
     limiter: bool = True  # TVD bound on the face values
+    projections: int = 2  # 2: Lily-Pad's Heun; 1: predictor with the lagged pressure
     dtype: str = "float32"
     u_in: float = 1.0  # inflow speed in U (0 gives fluid at rest, for tests)
     name: str = "custom"
@@ -68,6 +69,10 @@ class FlowConfig:
         if self.eta is not None and not self.eta > 0:
             raise ValueError(
                 f"FlowConfig.eta must be positive or None, got {self.eta!r}"
+            )
+        if self.projections not in (1, 2):
+            raise ValueError(
+                f"FlowConfig.projections must be 1 or 2, got {self.projections!r}"
             )
         if self.max_rotation < 0:
             raise ValueError(

@@ -8,7 +8,9 @@ Heun's predictor-corrector on ``du/dt = R(u) - grad p``, ``R = -div(u u) + nu la
     corrector:  u  = P(B((u0 + u1 + dt R(u1)) / 2))
 
 with ``B`` the implicit penalisation (``brinkman.py``) and ``P`` the projection
-(``pressure.py``). Boundaries: uniform inflow, slip walls, a convective outflow
+(``pressure.py``). ``FlowConfig.projections = 1`` skips the predictor's projection and
+uses the previous step's pressure gradient there instead (one pressure solve per step).
+Boundaries: uniform inflow, slip walls, a convective outflow
 ``du/dt + U du/dx = 0`` whose flux is then corrected to match the inflow exactly (so the
 pressure problem is compatible).
 
@@ -28,7 +30,13 @@ import numpy as np
 from jaxflow import advection as advection_schemes
 from jaxflow.brinkman import make_penalisation, penalise, pressure_force
 from jaxflow.config import FlowConfig
-from jaxflow.operators import laplacian_u, laplacian_v, pad_u, pad_v
+from jaxflow.operators import (
+    laplacian_u,
+    laplacian_v,
+    pad_u,
+    pad_v,
+    subtract_gradient,
+)
 from jaxflow.pressure import make_neumann_solver, project
 
 
@@ -105,14 +113,16 @@ def make_step(config: FlowConfig, *, advection=None, pressure_solver=None):
     rhs = make_rhs(config, advection)
     n_bodies = len(config.bodies)
 
-    def stage(u, v, rotation):
+    def stage(u, v, rotation, projected=True):
         u = _fix_boundaries(u, config.u_in)
         u, v, removed = penalise(pen, u, v, rotation)
+        if not projected:
+            return u, v, None, removed
         u, v, phi = project(u, v, h, solve)
         return u, v, phi, removed
 
-    def step(state: FlowState, rotation):
-        rotation = jnp.broadcast_to(jnp.asarray(rotation, dtype), (n_bodies,))
+    def heun(state: FlowState, rotation):
+        # Lily-Pad's scheme: a projection after the predictor and after the corrector.
         u0, v0 = state.u, state.v
         ru, rv = rhs(u0, v0)
         u1, v1, phi1, m1 = stage(u0 + dt * ru, v0 + dt * rv, rotation)
@@ -123,11 +133,29 @@ def make_step(config: FlowConfig, *, advection=None, pressure_solver=None):
         # The corrector carries half of the predictor's penalisation and pressure
         # impulse.
         p = (0.5 * phi1 + phi2) / dt
-        total = (0.5 * m1 + m2) * h**2 / dt
+        return u2, v2, p, (0.5 * m1 + m2) * h**2 / dt
+
+    def heun_lagged_pressure(state: FlowState, rotation):
+        # One projection per step: the predictor uses the previous step's pressure
+        # gradient instead of its own projection (an incremental pressure-correction
+        # form of Heun's method, second order in time; van Kan 1986).
+        u0, v0 = state.u, state.v
+        ru0, rv0 = rhs(u0, v0)
+        gu, gv = subtract_gradient(ru0, rv0, state.p, h)
+        u1, v1, _, _ = stage(u0 + dt * gu, v0 + dt * gv, rotation, projected=False)
+        ru1, rv1 = rhs(u1, v1)
+        u2 = u0 + 0.5 * dt * (ru0 + ru1)
+        v2 = v0 + 0.5 * dt * (rv0 + rv1)
+        u2, v2, phi, m2 = stage(u2, v2, rotation)
+        return u2, v2, phi / dt, m2 * h**2 / dt
+
+    advance = heun if config.projections == 2 else heun_lagged_pressure
+
+    def step(state: FlowState, rotation):
+        rotation = jnp.broadcast_to(jnp.asarray(rotation, dtype), (n_bodies,))
+        u, v, p, total = advance(state, rotation)
         forces = Forces(total=total, pressure=pressure_force(pen, p, h))
-        new = FlowState(
-            u2, v2, p, state.t + jnp.asarray(dt, state.t.dtype), state.n + 1
-        )
+        new = FlowState(u, v, p, state.t + jnp.asarray(dt, state.t.dtype), state.n + 1)
         return new, forces
 
     return step

@@ -37,8 +37,9 @@ def test_uniform_flow_without_bodies_stays_uniform():
     np.testing.assert_allclose(np.asarray(state.v), 0.0, atol=1e-6)
 
 
-def test_body_at_rest_in_fluid_at_rest_stays_at_rest():
-    cfg = small_three(u_in=0.0)
+@pytest.mark.parametrize("projections", [1, 2])
+def test_body_at_rest_in_fluid_at_rest_stays_at_rest(projections):
+    cfg = small_three(u_in=0.0, projections=projections)
     state = initial_state(cfg)
     state, forces = jax.jit(make_rollout(cfg, 40))(state, jnp.zeros(3))
     assert float(jnp.abs(state.u).max()) < 1e-6
@@ -46,8 +47,9 @@ def test_body_at_rest_in_fluid_at_rest_stays_at_rest():
     assert float(jnp.abs(forces.total).max()) < 1e-5
 
 
-def test_projected_flow_is_divergence_free_float32():
-    cfg = small_three()
+@pytest.mark.parametrize("projections", [1, 2])
+def test_projected_flow_is_divergence_free_float32(projections):
+    cfg = small_three(projections=projections)
     state = initial_state(cfg, perturbation=0.1)
     state, _ = jax.jit(make_rollout(cfg, 30))(state, jnp.array([0.0, -2.0, 2.0]))
     assert state.u.dtype == jnp.float32
@@ -148,6 +150,7 @@ def test_checkpointed_rollout_equals_plain():
         (dict(dt=0.02), "dt"),
         (dict(max_rotation=10.0), "dt"),
         (dict(dtype="float16"), "dtype"),
+        (dict(projections=3), "projections"),
     ],
 )
 def test_bad_configuration_names_the_field(changes, field):
@@ -191,6 +194,20 @@ def test_gradient_of_mean_drag_matches_finite_differences(x64):
     grad = np.asarray(jax.jit(jax.grad(mean_cd))(e))
     f = jax.jit(mean_cd)
     h = 1e-4
-    fd = np.array([(f(e.at[i].add(h)) - f(e.at[i].add(-h))) / (2 * h) for i in range(2)])
+    fd = np.array(
+        [(f(e.at[i].add(h)) - f(e.at[i].add(-h))) / (2 * h) for i in range(2)]
+    )
     assert np.all(np.abs(grad) > 1e-3)
     np.testing.assert_allclose(grad, fd, rtol=0.02)
+
+
+def test_one_projection_scheme_agrees_with_heun():
+    """The lagged-pressure predictor changes the forces by far less than their size."""
+    rot = jnp.array([0.0, -1.0, 1.0])
+    out = []
+    for projections in (2, 1):
+        cfg = small_three(projections=projections)
+        s = initial_state(cfg, perturbation=0.1)
+        _, f = jax.jit(make_rollout(cfg, 100))(s, rot)
+        out.append(2 * np.asarray(f.total[50:, 0, 0]).mean())
+    assert out[1] == pytest.approx(out[0], rel=0.03)
