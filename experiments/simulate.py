@@ -66,6 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--average-from", type=float, default=60.0)
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     p.add_argument(
+        "--projections",
+        type=int,
+        choices=[1, 2],
+        default=2,
+        help="pressure solves per step (2: Lily-Pad's Heun)",
+    )
+    p.add_argument(
         "--force",
         choices=["total", "pressure"],
         default="total",
@@ -96,6 +103,7 @@ def make_config(args):
     if args.dt is not None:
         changes["dt"] = args.dt
     changes["dtype"] = args.dtype
+    changes["projections"] = args.projections
     rates = [args.main_rotation] + ([] if args.single else [args.eps1, args.eps2])
     changes["max_rotation"] = max(abs(r) for r in rates)
     base = (paper if args.preset == "paper" else published_code)(**changes)

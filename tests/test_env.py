@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flows import tiny_three
 
-from jaxflow.config import FlowConfig, three_cylinders
 from jaxflow.envs.cylinders import (
     CylinderTask,
     EnvParams,
@@ -18,17 +18,9 @@ from jaxflow.filters import KalmanParams
 
 
 def tiny_task(dtype="float32", **kw):
-    flow = FlowConfig(
-        bodies=three_cylinders(0.2, x0=2.5, height=4.0),
-        cells_per_d=12,
-        length=8.0,
-        height=4.0,
-        re=100.0,
-        dt=0.01,
-        dtype=dtype,
-        name="tiny",
+    base = dict(
+        flow=tiny_three(dtype=dtype), steps_per_action=4, t_start=1.0, t_end=1.2
     )
-    base = dict(flow=flow, steps_per_action=4, t_start=1.0, t_end=1.2)
     base.update(kw)
     return CylinderTask(**base)
 

@@ -4,8 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flows import tiny_three
 
-from jaxflow.config import FlowConfig, paper, single_cylinder, three_cylinders
+from jaxflow.config import FlowConfig, paper, single_cylinder
 from jaxflow.operators import divergence
 from jaxflow.solver import (
     Forces,
@@ -18,17 +19,19 @@ from jaxflow.solver import (
 
 
 def small_three(**kw):
-    """The three-cylinder layout on a coarse grid (12 cells per D, 8 D x 4 D)."""
-    base = dict(cells_per_d=12, length=8.0, height=4.0, re=100.0, dt=0.01)
-    base.update(kw)
-    return FlowConfig(
-        bodies=three_cylinders(0.2, x0=2.5, height=base["height"]), **base
-    )
+    return tiny_three(name="custom", **kw)
 
 
-def test_uniform_flow_without_bodies_stays_uniform():
+@pytest.mark.parametrize("projections", [1, 2])
+def test_uniform_flow_without_bodies_stays_uniform(projections):
     cfg = FlowConfig(
-        bodies=(), cells_per_d=8, length=4.0, height=2.0, re=100.0, dt=0.02
+        bodies=(),
+        cells_per_d=8,
+        length=4.0,
+        height=2.0,
+        re=100.0,
+        dt=0.02,
+        projections=projections,
     )
     state = initial_state(cfg)
     state, forces = jax.jit(make_rollout(cfg, 50))(state, jnp.zeros(0))
@@ -73,10 +76,10 @@ def test_rotation_drives_flow_around_a_spinning_cylinder():
     assert float(state.v[i, j]) > 0.05
 
 
-def test_mirror_symmetry(x64):
-    """(eps1, eps2) and (-eps2, -eps1): equal Cd, opposite Cl (Fan et al. Fig. 1
-    layout)."""
-    cfg = small_three(dtype="float64", max_rotation=3.0)
+@pytest.mark.parametrize("projections", [1, 2])
+def test_mirror_symmetry(x64, projections):
+    """(eps1, eps2) and (-eps2, -eps1): equal Cd, opposite Cl (Fan et al. Fig. 1)."""
+    cfg = small_three(dtype="float64", max_rotation=3.0, projections=projections)
     roll = jax.jit(make_rollout(cfg, 200))
     s0 = initial_state(cfg)
     _, fa = roll(s0, jnp.array([0.0, -1.0, 3.0]))

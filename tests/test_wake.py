@@ -1,22 +1,12 @@
 import numpy as np
 import pytest
+from flows import tiny_three
 
 from jaxflow import wake
-from jaxflow.config import FlowConfig, three_cylinders
 
 
 def tiny(**kw):
-    base = dict(
-        bodies=three_cylinders(0.2, x0=2.5, height=4.0),
-        cells_per_d=12,
-        length=8.0,
-        height=4.0,
-        re=100.0,
-        dt=0.01,
-        name="tiny",
-    )
-    base.update(kw)
-    return FlowConfig(**base)
+    return tiny_three(**kw)
 
 
 def test_developed_wake_is_cached_and_reused(tmp_path, monkeypatch):
