@@ -35,7 +35,7 @@ def test_re40_steady_drag_and_recirculation():
 
 def test_re100_shedding_drag_and_strouhal():
     """Literature (Williamson 1996; Park et al. 1998): Cd 1.33-1.36, St 0.164-0.166."""
-    cfg, _, cd, cl = run_single(100.0, 24, 0.0125, 200.0, 120.0)
+    cfg, _, cd, cl = run_single(100.0, 32, 0.009375, 200.0, 120.0)
     assert 1.30 <= cd.mean() <= 1.45
     assert 0.155 <= strouhal(cl, cfg.dt) <= 0.175
 
