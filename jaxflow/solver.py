@@ -165,9 +165,8 @@ def initial_state(config: FlowConfig, perturbation: float = 0.0) -> FlowState:
     """Impulsive start: uniform stream, bodies at rest, projected to be divergence-free.
 
     ``perturbation`` adds a small cross-flow bump ``v`` one diameter behind the first
-    body,
-    even in y, which breaks the mirror symmetry so that shedding starts without waiting
-    for round-off.
+    body, even in y, which breaks the mirror symmetry so that shedding starts without
+    waiting for round-off.
     """
     dtype = _dtype(config)
     grid = config.grid
