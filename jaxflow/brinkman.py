@@ -9,15 +9,12 @@ so there is no ``dt <= eta`` limit:
     u <- u + beta (u_b - u),    beta = (dt chi / eta) / (1 + dt chi / eta).
 
 With ``eta = None`` (the default) the limit ``eta -> 0`` is taken with the smooth mask
-as
-the blending weight, ``beta = chi``: the velocity is the rigid-body velocity where the
-cell
-is solid and blends over the mask's band, as in WaterLily's immersion (Weymouth & Yue
-2011).
+as the blending weight, ``beta = chi``: the velocity is the rigid-body velocity where
+the cell is solid and blends over the mask's band, as in WaterLily's immersion (Weymouth
+& Yue 2011).
 
 The force on body k is the momentum the step removes from the fluid where that body's
-mask
-acts (the reaction of the penalisation term), divided by the time step.
+mask acts (the reaction of the penalisation term), divided by the time step.
 
 All masks are evaluated once, on one static box around all bodies, so the step touches
 only the few thousand cells near the cylinders.

@@ -1,13 +1,10 @@
 """Finite differences on the staggered grid (second order, see ``grid.py``).
 
 Boundary conditions of the paper's solver (Lily-Pad, Weymouth & Yue 2011; Fan et al.
-2020
-§2): uniform inflow ``u = U, v = 0`` at x = 0; slip walls ``v = 0, du/dy = 0`` at y = 0
-and
-y = H; at x = L the outflow face is set by ``outflow.py`` and the tangential velocity
-has
-zero gradient. They enter through the ghost values built by :func:`pad_u` and
-:func:`pad_v`; the stored arrays hold no ghosts.
+2020 §2): uniform inflow ``u = U, v = 0`` at x = 0; slip walls ``v = 0, du/dy = 0`` at y
+= 0 and y = H; at x = L the outflow face is set by the convective exit condition in
+``solver.py`` and the tangential velocity has zero gradient. They enter through the
+ghost values built by :func:`pad_u` and :func:`pad_v`; the stored arrays hold no ghosts.
 """
 
 from __future__ import annotations
@@ -19,8 +16,7 @@ def pad_u(u):
     """``u`` with one ghost face/row on every side: shape ``(nx + 3, ny + 2)``.
 
     In x the boundary faces are real unknowns, and the ghosts beyond them copy them
-    (uniform
-    inflow, zero-gradient outflow); in y the slip walls mirror ``u`` evenly.
+    (uniform inflow, zero-gradient outflow); in y the slip walls mirror ``u`` evenly.
     """
     u = jnp.concatenate([u[:1], u, u[-1:]], axis=0)
     return jnp.concatenate([u[:, :1], u, u[:, -1:]], axis=1)
@@ -31,8 +27,7 @@ def pad_v(v):
 
     At the inlet ``v = 0`` on the face x = 0, so the ghosts are the odd mirror; at the
     outlet they copy the last column (zero gradient); at the slip walls ``v`` is odd
-    about
-    the wall face.
+    about the wall face.
     """
     v = jnp.concatenate([-v[1::-1], v, v[-1:], v[-1:]], axis=0)
     return jnp.concatenate([-v[:, 1:2], v, -v[:, -2:-1]], axis=1)

@@ -5,14 +5,11 @@ correction, slip walls) the projection's potential has zero normal gradient on a
 sides, so the five-point Neumann Laplacian is diagonalised by the 2-D DCT-II (its
 eigenvalues are ``(2 cos(pi k1 / nx) - 2 + 2 cos(pi k2 / ny) - 2) / h^2``).
 
-Rather than two real DCTs (``jax.scipy.fft.dctn``, measured 2.3-4.5 ms at 384 x 192 on
-2 cores), the solve uses Makhoul's (1980) mapping of the DCT-II onto a same-size real
-FFT
+Rather than two real DCTs (``jax.scipy.fft.dctn``, measured 2.3-4.5 ms at 384 x 192 on 2
+cores), the solve uses Makhoul's (1980) mapping of the DCT-II onto a same-size real FFT
 of the even/odd-reordered input. In the FFT domain, "DCT, divide by the eigenvalue,
-inverse
-DCT" is an elementwise real-linear map of each half-spectrum coefficient ``a = V[k1,
-k2]``
-and its mirror ``b = V[-k1, k2]``:
+inverse DCT" is an elementwise real-linear map of each half-spectrum coefficient ``a =
+V[k1, k2]`` and its mirror ``b = V[-k1, k2]``:
 
     V'[k1, k2] = g * (Re(A a + B b) - i Re(C a + D b)),
 

@@ -1,8 +1,8 @@
 """The time step of the penalised Navier-Stokes equations, and rollouts.
 
 Scheme (Lily-Pad's, Weymouth & Yue 2011 §2, with Brinkman penalisation in place of
-BDIM):
-Heun's predictor-corrector on ``du/dt = R(u) - grad p``, ``R = -div(u u) + nu lap u``,
+BDIM): Heun's predictor-corrector on ``du/dt = R(u) - grad p``, ``R = -div(u u) + nu lap
+u``,
 
     predictor:  u1 = P(B(u0 + dt R(u0)))
     corrector:  u  = P(B((u0 + u1 + dt R(u1)) / 2))
