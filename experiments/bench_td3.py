@@ -29,6 +29,7 @@ import platform
 import statistics
 import sys
 import time
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -49,6 +50,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=int, default=4, help="vmapped batch size")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-sb3", action="store_true", help="skip SB3 even if found")
+    parser.add_argument(
+        "--sb3-threads",
+        type=int,
+        nargs="+",
+        help="torch thread counts to time SB3 with; the fastest is the baseline "
+        "(default: 1 and the CPU count, since torch's OpenMP threads collapse "
+        "when the cores are shared)",
+    )
     parser.add_argument("--json", type=pathlib.Path, help="write the numbers here")
     return parser
 
@@ -167,6 +176,11 @@ def make_sb3(config: TD3Config, n_updates: int):
     """SB3 TD3 ``train(gradient_steps, batch_size)`` with the same networks, on a
     full buffer of random transitions; returns ``(train, info)``, or ``(None,
     reason)`` if stable_baselines3 does not import."""
+    # torch's OpenMP threads spin at barriers; on cores shared with other work
+    # that collapses SB3 (50 steps: 37 s with 2 threads vs 0.9 s passive, measured
+    # here), so let them sleep. Only effective before torch is first imported.
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         import gymnasium as gym
         import torch
@@ -212,10 +226,14 @@ def make_sb3(config: TD3Config, n_updates: int):
     rb.full, rb.pos = True, 0
     model.train(gradient_steps=10, batch_size=config.batch_size)  # warm caches
 
-    def train():
+    def train(threads: int):
+        torch.set_num_threads(threads)
         model.train(gradient_steps=n_updates, batch_size=config.batch_size)
 
-    info = {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+    info = {
+        "torch": torch.__version__,
+        "torch_default_threads": torch.get_num_threads(),
+    }
     return train, info
 
 
@@ -258,15 +276,27 @@ def run(args: argparse.Namespace) -> dict:
         "matmul_chain": lambda: chain(*chain_args),
         "vmapped": lambda: vupdate(states, bufs, keys),
     }
-    sb3 = None
+    sb3, threads = None, sorted(set(args.sb3_threads or [1, os.cpu_count() or 1]))
     if not args.no_sb3:
         sb3_train, sb3 = make_sb3(config, n)
         if sb3_train is not None:
-            fns["sb3"] = sb3_train
+            for t in threads:
+                fns[f"sb3_{t}_threads"] = partial(sb3_train, t)
     timed = _time_rounds(fns, args.repeats)
     single, mm, vm = timed["single"], timed["matmul_chain"], timed["vmapped"]
-    if "sb3" in timed:
-        sb3 = timed["sb3"] | sb3
+    sb3_runs = {
+        t: timed[f"sb3_{t}_threads"] for t in threads if f"sb3_{t}_threads" in timed
+    }
+    if sb3_runs:
+        best = min(sb3_runs, key=lambda t: sb3_runs[t]["min_s"])
+        sb3 = (
+            sb3_runs[best]
+            | sb3
+            | {
+                "torch_threads": best,
+                "by_threads": {str(t): v for t, v in sb3_runs.items()},
+            }
+        )
 
     t1, tv, tm = single["min_s"], vm["min_s"], mm["min_s"]
     gflops = flops["per_update"] * n / t1 / 1e9

@@ -441,9 +441,7 @@ def plot_curves(results: dict, path: pathlib.Path) -> pathlib.Path:
             color="C0",
             label=f"deterministic eval (mean of {s['seeds']} seeds)",
         )
-    if s["protocol"] == "episodic" or s["warmup_episodes"] == 0:
-        pass
-    else:
+    if s["warmup_episodes"]:
         ax.axvspan(0, s["warmup_episodes"], color="0.9", label="random warm-up")
     ax.axhline(-200, color="k", ls=":", lw=0.8, label="target -200")
     ax.set_xlabel("episode")
