@@ -99,10 +99,12 @@ def bench_env(args) -> dict:
         return jax.lax.scan(body, state, jax.random.split(key, n_actions))
 
     _, state = env.reset(jax.random.key(0), params)
-    env_time = best_time(jax.jit(episode), state, jax.random.key(1), args.repeats)
+    env_time = best_time(
+        jax.jit(episode), state, jax.random.key(1), repeats=args.repeats
+    )
     roll = jax.jit(make_rollout(cfg, n_actions * spa))
     rot = jnp.array([0.0, -2.5, 2.5], jnp.float32)
-    bare_time = best_time(roll, wake, rot, args.repeats)
+    bare_time = best_time(roll, wake, rot, repeats=args.repeats)
     result = {
         "actions": n_actions,
         "steps_per_action": spa,
