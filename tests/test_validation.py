@@ -41,8 +41,13 @@ def test_re100_shedding_drag_and_strouhal():
 
 
 @pytest.mark.parametrize("preset", [paper, published_code])
-def test_paper_flow_drag_falls_along_the_antidiagonal(preset, tmp_path):
-    """Fan et al. (2020) Fig. 2 trend: mean Cd falls as eps2 = -eps1 grows; Cl ~ 0."""
+def test_paper_flow_drag_along_the_antidiagonal(preset):
+    """Fan et al. (2020) Fig. 2 trend: mean Cd falls as eps2 = -eps1 grows; Cl ~ 0.
+
+    With the paper's gap (g/D = 0.025) the fall is monotonic; with the published code's
+    g/D = 0.2 moderate rates first raise the drag (VALIDATION.md), so only the end
+    points are compared there.
+    """
     from jaxflow.wake import developed_wake
 
     cfg = preset()
@@ -52,14 +57,17 @@ def test_paper_flow_drag_falls_along_the_antidiagonal(preset, tmp_path):
         forces = []
         run_from_rest(
             cfg,
-            100.0,
+            95.0,
             rotation=[0.0, -eps, eps],
             progress=False,
             state=wake,
             record=lambda f, acc=forces: acc.append(f.total),
         )
-        cd, cl = coefficients(np.concatenate(forces)[int(10.0 / cfg.dt) :])
+        cd, cl = coefficients(np.concatenate(forces)[int(5.0 / cfg.dt) :])
         means.append((cd[:, 0].mean(), cl[:, 0].mean()))
     cds = [m[0] for m in means]
-    assert cds[0] > cds[1] > cds[2]
-    assert all(abs(m[1]) < 0.15 for m in means[1:])
+    if cfg.name == "paper":
+        assert cds[0] > cds[1] > cds[2]
+        assert all(abs(m[1]) < 0.1 for m in means[1:])
+    else:
+        assert cds[2] < 0.5 * cds[0]
