@@ -318,6 +318,8 @@ def run(args: argparse.Namespace) -> dict:
             ):
                 raise SystemExit(f"--resume: setting {k!r} differs from the run's")
         state = checkpoint.restore(args.out, state)
+        # The history is filled in place on the host: writable numpy copies.
+        state["history"] = {k: np.array(v) for k, v in state["history"].items()}
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "settings.json").write_text(json.dumps(settings, indent=2))
