@@ -194,7 +194,7 @@ def summarise(rows: list[dict], eps_max: float, d_ratio: float = 0.125) -> dict:
     }
 
 
-def plot(rows: list[dict], summary: dict, n: int, path: pathlib.Path, title: str):
+def plot(rows: list[dict], summary: dict, path: pathlib.Path, title: str):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -310,7 +310,7 @@ def main(argv=None) -> dict:
     summary["points_this_run"] = int(len(todo))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if not args.no_plot:
-        plot(rows, summary, args.n, out / "sweep.png", config.name)
+        plot(rows, summary, out / "sweep.png", config.name)
     b = summary["best"]
     print(
         f"Cd0 = {summary['cd0']:.4f}; best static point Cd* = {b['cd']:.4f} at "

@@ -34,55 +34,53 @@ def fields(g):
     return (xu, yu, u), (xv, yv, v)
 
 
+def measured_order(error_on, period=2 * np.pi):
+    """Slope of log(max error) against log(h) over the grids of ``SIZES``."""
+    grids = [Grid(n, n, period / n) for n in SIZES]
+    return slope([g.h for g in grids], [error_on(g) for g in grids])
+
+
 def test_divergence_order(x64):
-    errs, hs = [], []
-    for n in SIZES:
-        g = Grid(n, n, 2 * np.pi / n)
+    def error(g):
         (_, _, u), (_, _, v) = fields(g)
         x, y = g.centres()
         exact = 0.5 * np.cos(x) * np.cos(y) + 0.3 * np.cos(x) * np.cos(y)
-        e = np.asarray(divergence(jnp.asarray(u), jnp.asarray(v), g.h)) - exact
-        errs.append(np.abs(e).max())
-        hs.append(g.h)
-    assert slope(hs, errs) >= 1.8
+        div = np.asarray(divergence(jnp.asarray(u), jnp.asarray(v), g.h))
+        return np.abs(div - exact).max()
+
+    assert measured_order(error) >= 1.8
 
 
 def test_laplacian_order(x64):
-    errs, hs = [], []
-    for n in SIZES:
-        g = Grid(n, n, 2 * np.pi / n)
+    def error(g):
         (x, y, u), _ = fields(g)
         lap = np.asarray(laplacian_u(pad_u(jnp.asarray(u)), g.h))
         m = interior(x, y)
-        errs.append(np.abs(lap[m] - (-2 * 0.5 * np.sin(x) * np.cos(y))[m]).max())
-        hs.append(g.h)
-    assert slope(hs, errs) >= 1.8
+        return np.abs(lap[m] - (-2 * 0.5 * np.sin(x) * np.cos(y))[m]).max()
+
+    assert measured_order(error) >= 1.8
 
 
 def test_neumann_laplacian_order(x64):
-    errs, hs = [], []
-    for n in SIZES:
-        g = Grid(n, n, np.pi / n)
+    def error(g):
         x, y = g.centres()
         p = np.cos(x) * np.cos(2 * y)  # zero normal gradient on the walls
         lap = np.asarray(laplacian_neumann(jnp.asarray(p), g.h))
-        errs.append(np.abs(lap + 5 * p).max())
-        hs.append(g.h)
-    assert slope(hs, errs) >= 1.8
+        return np.abs(lap + 5 * p).max()
+
+    assert measured_order(error, period=np.pi) >= 1.8
 
 
 def test_vorticity_order(x64):
-    errs, hs = [], []
-    for n in SIZES:
-        g = Grid(n, n, 2 * np.pi / n)
+    def error(g):
         (_, _, u), (_, _, v) = fields(g)
         x, y = g.nodes()
         exact = -0.3 * np.sin(x) * np.sin(y) + 0.5 * np.sin(x) * np.sin(y)
         w = np.asarray(vorticity(jnp.asarray(u), jnp.asarray(v), g.h))
         m = interior(x, y)
-        errs.append(np.abs(w[m] - exact[m]).max())
-        hs.append(g.h)
-    assert slope(hs, errs) >= 1.8
+        return np.abs(w[m] - exact[m]).max()
+
+    assert measured_order(error) >= 1.8
 
 
 def convection_errors(u_of, v_of, exact_of, limit):
