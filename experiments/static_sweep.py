@@ -83,6 +83,27 @@ def grid_points(n: int, eps_max: float) -> np.ndarray:
     return np.stack([e1.ravel(), e2.ravel()], axis=1)
 
 
+def same_sweep(stored: dict, current: dict) -> bool:
+    """Whether a run folder's ``config.json`` describes the sweep about to run.
+
+    Flow-config fields added since the folder was written compare at their defaults, so
+    a newer version of the code can still resume an older sweep.
+    """
+    import dataclasses
+
+    from jaxflow.config import FlowConfig
+
+    defaults = {
+        f.name: f.default
+        for f in dataclasses.fields(FlowConfig)
+        if f.default is not dataclasses.MISSING
+    }
+    a, b = json.loads(json.dumps(stored)), json.loads(json.dumps(current))
+    for m in (a, b):
+        m["flow"] = {**json.loads(json.dumps(defaults)), **m.get("flow", {})}
+    return a == b
+
+
 def read_table(path: pathlib.Path) -> list[dict]:
     if not path.exists():
         return []
@@ -257,7 +278,7 @@ def main(argv=None) -> dict:
     }
     meta_path = out / "config.json"
     if meta_path.exists():
-        if json.loads(meta_path.read_text()) != json.loads(json.dumps(meta)):
+        if not same_sweep(json.loads(meta_path.read_text()), meta):
             raise SystemExit(
                 f"error: {out} holds a sweep with another configuration; "
                 "choose another --out"
@@ -305,10 +326,15 @@ def main(argv=None) -> dict:
             rows.extend(new)
         bar.close()
     wall = time.perf_counter() - start
+    summary_path = out / "summary.json"
+    before = 0.0
+    if summary_path.exists():  # a resumed sweep adds to the time already spent
+        before = json.loads(summary_path.read_text()).get("wall_time_s_total", 0.0)
     summary = summarise(rows, args.eps_max)
     summary["wall_time_s_this_run"] = wall
+    summary["wall_time_s_total"] = before + wall
     summary["points_this_run"] = int(len(todo))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    summary_path.write_text(json.dumps(summary, indent=2))
     if not args.no_plot:
         plot(rows, summary, out / "sweep.png", config.name)
     b = summary["best"]

@@ -97,3 +97,17 @@ def test_another_configuration_in_the_same_folder_is_refused(tmp_path, cache):
     static_sweep.main(ARGS + ["--out", str(tmp_path / "s"), "--n", "1"])
     with pytest.raises(SystemExit, match="another configuration"):
         static_sweep.main(ARGS + ["--out", str(tmp_path / "s"), "--n", "3"])
+
+
+def test_same_sweep_tolerates_fields_added_at_their_defaults():
+    from jaxflow.config import paper
+
+    current = {"flow": paper().to_dict(), "n": 13}
+    older = {
+        "flow": {k: v for k, v in paper().to_dict().items() if k != "projections"},
+        "n": 13,
+    }
+    assert static_sweep.same_sweep(older, current)
+    assert not static_sweep.same_sweep({**older, "n": 11}, current)
+    changed = {"flow": {**paper().to_dict(), "re": 400.0}, "n": 13}
+    assert not static_sweep.same_sweep(changed, current)
