@@ -55,6 +55,13 @@ def build_parser():
     p.add_argument("--cells-per-d", type=int, default=None)
     p.add_argument("--domain", default=None, help="LxH in D")
     p.add_argument("--re", type=float, default=None)
+    p.add_argument(
+        "--projections",
+        type=int,
+        choices=[1, 2],
+        default=None,
+        help="pressure solves per step (default: the FlowConfig default)",
+    )
     p.add_argument("--out", type=pathlib.Path, default=None)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-plot", action="store_true")
@@ -73,6 +80,8 @@ def sweep_config(args):
         )
     if args.re is not None:
         changes["re"] = args.re
+    if args.projections is not None:
+        changes["projections"] = args.projections
     return (paper if args.preset == "paper" else published_code)(**changes)
 
 
