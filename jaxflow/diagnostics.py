@@ -1,4 +1,4 @@
-"""Force coefficients, Strouhal number, vorticity and wake measures.
+"""Force coefficients, Strouhal number and wake measures (vorticity: ``operators``).
 
 Coefficients use the main cylinder's diameter for every body, as in Fan et al.
 (2020): ``Cd = F_x / (1/2 rho U^2 D)``, ``Cl = F_y / (1/2 rho U^2 D)``; forces from the
@@ -8,8 +8,6 @@ solver are already per unit span in units of ``rho U^2 D``.
 from __future__ import annotations
 
 import numpy as np
-
-from jaxflow.operators import vorticity  # noqa: F401  (re-exported: the diagnostic)
 
 
 def coefficients(forces):

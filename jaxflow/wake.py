@@ -126,16 +126,13 @@ def save_state(path, state: FlowState, meta: dict | None = None, history=None):
     os.replace(tmp, path)
 
 
-def load_state(path, dtype=None):
+def load_state(path):
     """``(state, history)`` from :func:`save_state` (``history`` None if not saved)."""
     with np.load(path) as data:
         fields = {k: data[k] for k in FlowState._fields}
         history = None
         if "history_total" in data:
             history = Forces(data["history_total"], data["history_pressure"])
-    if dtype is not None:
-        for k in ("u", "v", "p", "t"):
-            fields[k] = fields[k].astype(dtype)
     return FlowState(**{k: jnp.asarray(v) for k, v in fields.items()}), history
 
 
