@@ -29,11 +29,13 @@ because a ``lax.cond`` around the scan becomes a ``select`` of both branches und
 """
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -58,10 +60,26 @@ class TD3Config:
     policy_delay: int = 2
 
     def __post_init__(self):
+        for name in ("obs_dim", "action_dim", "batch_size", "capacity",
+                     "policy_delay"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise ValueError(
+                    f"TD3Config.{name} must be an integer, got {value!r}"
+                )
         if self.obs_dim < 1 or self.action_dim < 1:
-            raise ValueError("obs_dim and action_dim must be positive")
-        if not self.hidden or any(w < 1 for w in self.hidden):
-            raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
+            raise ValueError(
+                f"TD3Config.obs_dim and action_dim must be >= 1, got "
+                f"{self.obs_dim}, {self.action_dim}"
+            )
+        if not isinstance(self.hidden, tuple | list) or not self.hidden or any(
+            isinstance(w, bool) or not isinstance(w, int | np.integer) or w < 1
+            for w in self.hidden
+        ):
+            raise ValueError(
+                "TD3Config.hidden must be a non-empty sequence of layer widths >= 1 "
+                f"(e.g. (256, 256)), got {self.hidden!r}"
+            )
         object.__setattr__(self, "hidden", tuple(int(w) for w in self.hidden))
         if self.batch_size < 1 or self.capacity < self.batch_size:
             raise ValueError(
@@ -90,6 +108,31 @@ class TD3Params:
     target_noise: float = 0.2
     noise_clip: float = 0.5
     explore_std: float = 0.1
+
+    def __post_init__(self):
+        # Python numbers are checked; arrays and tracers (vmap, grad) pass.
+        bounds = {
+            # 0 is allowed (frozen networks or targets; also vmap axis specs).
+            "learning_rate": (0.0, True, None),
+            "gamma": (0.0, True, 1.0),
+            "tau": (0.0, True, 1.0),
+            "target_noise": (0.0, True, None),
+            "noise_clip": (0.0, True, None),
+            "explore_std": (0.0, True, None),
+        }
+        for name, (low, inclusive, high) in bounds.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                continue
+            ok = math.isfinite(value) and (value >= low if inclusive else value > low)
+            ok = ok and (high is None or value <= high)
+            if not ok:
+                lo = f"{'>=' if inclusive else '>'} {low:g}"
+                hi = "" if high is None else f" and <= {high:g}"
+                raise ValueError(
+                    f"TD3Params.{name} must be a finite number {lo}{hi}, "
+                    f"got {value!r}"
+                )
 
 
 @struct.dataclass

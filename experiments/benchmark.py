@@ -219,6 +219,11 @@ def main(argv=None):
         if not any(a.dest == "json" for a in t._actions):
             t.add_argument("--json", type=pathlib.Path)
     args = p.parse_args(argv)
+    for name in ("repeats", "steps", "actions", "updates", "batch", "seeds",
+                 "capacity", "episodes"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            p.error(f"--{name} must be >= 1, got {value}")
     if args.what == "solver":
         result = bench_solver(args)
     elif args.what == "env":

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 import time
@@ -125,17 +126,24 @@ def make_config(args):
 
 
 def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.dtype == "float64":
         import jax
 
         jax.config.update("jax_enable_x64", True)
-    if not 0 <= args.average_from < args.t_end:
-        raise SystemExit("--average-from must lie in [0, --t-end)")
+    rates = (args.main_rotation, args.eps1, args.eps2)
+    if not all(math.isfinite(r) for r in rates):
+        parser.error(f"rotation rates must be finite, got {list(rates)}")
+    if not math.isfinite(args.t_end) or not 0 <= args.average_from < args.t_end:
+        parser.error("--t-end must be finite and --average-from lie in [0, --t-end)")
     try:
         config, rates = make_config(args)
     except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
+    if args.t_end < config.dt:
+        parser.error(f"--t-end {args.t_end:g} is below one time step dt = "
+                     f"{config.dt:g}")
 
     from jaxflow.diagnostics import coefficients, summarise
     from jaxflow.wake import run_from_rest

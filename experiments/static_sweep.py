@@ -18,12 +18,15 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import pathlib
 import sys
 import time
 
 import numpy as np
+
+from jaxflow.envs.cylinders import skin_friction_coefficient
 
 COLUMNS = [
     "eps1",
@@ -35,7 +38,9 @@ COLUMNS = [
     "cdp_mean",
     "clp_mean",
 ]
-C_F = 0.0097  # Fan et al. (2020): C_f = 0.027 / Re_d^(1/7)
+#: The tank's C_f (Fan et al. 2020): 0.027 / Re_d^(1/7) at Re_d = 1270. The sweep's
+#: eta uses the same formula at the swept flow's Re_d unless told otherwise.
+C_F_TANK = 0.0097
 
 
 def build_parser():
@@ -191,8 +196,11 @@ def make_batch_runner(config, n_settle: int, n_average: int, chunk: int):
     return run
 
 
-def summarise(rows: list[dict], eps_max: float, d_ratio: float = 0.125) -> dict:
-    """Cd0, the best static point and the eta curve along eps1 = -eps2 (eps2 >= 0)."""
+def summarise(
+    rows: list[dict], eps_max: float, d_ratio: float = 0.125, c_f: float = C_F_TANK
+) -> dict:
+    """Cd0, the best static point and the eta curve along eps1 = -eps2 (eps2 >= 0),
+    with eta = (Cd0 - Cd) - C_f (pi d / D)(|eps1|^3 + |eps2|^3) (Fan et al. 2020)."""
     e1 = np.array([r["eps1"] for r in rows])
     e2 = np.array([r["eps2"] for r in rows])
     cd = np.array([r["cd_mean"] for r in rows])
@@ -204,7 +212,7 @@ def summarise(rows: list[dict], eps_max: float, d_ratio: float = 0.125) -> dict:
     order = np.argsort(e2[diag])
     eps = e2[diag][order]
     cd_diag = cd[diag][order]
-    eta = (cd0 - cd_diag) - C_F * np.pi * d_ratio * 2 * np.abs(eps) ** 3
+    eta = (cd0 - cd_diag) - c_f * np.pi * d_ratio * 2 * np.abs(eps) ** 3
     k = int(np.argmax(eta)) if eta.size else None
     return {
         "cd0": cd0,
@@ -221,6 +229,7 @@ def summarise(rows: list[dict], eps_max: float, d_ratio: float = 0.125) -> dict:
             "eta": eta.tolist(),
         },
         "eta_max": None if k is None else {"eps2": float(eps[k]), "eta": float(eta[k])},
+        "c_f": float(c_f),
     }
 
 
@@ -262,15 +271,25 @@ def plot(rows: list[dict], summary: dict, path: pathlib.Path, title: str):
 
 
 def main(argv=None) -> dict:
-    args = build_parser().parse_args(argv)
-    if args.n < 1 or args.batch < 1 or args.t_average <= 0 or args.t_settle < 0:
-        raise SystemExit(
-            "error: --n, --batch and --t-average must be positive, --t-settle >= 0"
-        )
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.n < 1 or args.n % 2 == 0:
+        parser.error(f"--n must be an odd integer >= 1 (the grid must hold eps = 0 "
+                     f"for Cd0), got {args.n}")
+    for name in ("batch", "chunk"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    finite = (args.t_average, args.t_settle, args.t_start, args.eps_max)
+    if not all(math.isfinite(v) for v in finite):
+        parser.error("--t-average, --t-settle, --t-start and --eps-max must be finite")
+    if args.t_average <= 0 or args.t_settle < 0 or args.t_start <= 0:
+        parser.error("--t-average and --t-start must be > 0, --t-settle >= 0")
+    if not 0 <= args.eps_max <= 5.0:
+        parser.error(f"--eps-max must be in [0, 5], got {args.eps_max}")
     try:
         config = sweep_config(args)
     except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+        parser.exit(2, f"{parser.prog}: error: {e}\n")
     from tqdm.auto import tqdm
 
     from jaxflow.wake import developed_wake
@@ -339,7 +358,9 @@ def main(argv=None) -> dict:
     before = 0.0
     if summary_path.exists():  # a resumed sweep adds to the time already spent
         before = json.loads(summary_path.read_text()).get("wall_time_s_total", 0.0)
-    summary = summarise(rows, args.eps_max)
+    d_ratio = config.bodies[1].d / config.bodies[0].d
+    c_f = skin_friction_coefficient(config.re * d_ratio)
+    summary = summarise(rows, args.eps_max, d_ratio, c_f)
     summary["wall_time_s_this_run"] = wall
     summary["wall_time_s_total"] = before + wall
     summary["points_this_run"] = int(len(todo))

@@ -13,12 +13,13 @@ standard task, under two protocols.
   whole episode with the current policy plus N(0, 0.1^2) noise, then 1000 critic
   updates; lr 1e-4, batch 512; no update until the buffer holds one batch.
 
-All seeds run as one ``jit(vmap)`` program per episode; the host loop over episodes
-draws the progress bar, gates the first updates, evaluates the deterministic policy
-and writes an atomic checkpoint after every episode (``--out``), from which
-``--resume`` continues bit for bit. Seed ``i`` uses ``fold_in(key, i)``, so its run
-does not depend on how many seeds run beside it. Actions live in ``[-1, 1]^m`` and
-are mapped affinely onto the environment's box.
+All seeds run as one ``jit(vmap)`` program per episode, built by the generic trainer
+(``agents.trainer``) with its auto-reset adapter (gymnax resets by itself and reports
+the true successor in ``info["final_observation"]``); its host loop gates the first
+updates, evaluates the deterministic policy and writes an atomic checkpoint after every
+episode (``--out``), from which ``--resume`` continues bit for bit. Seed ``i`` uses
+``fold_in(key, i)``, so its run does not depend on how many seeds run beside it.
+Actions live in ``[-1, 1]^m`` and are mapped affinely onto the environment's box.
 
 The replay buffer holds every transition of the run by default (``--capacity``
 defaults to episodes x episode length), which for runs shorter than 10^6 steps is
@@ -33,169 +34,19 @@ import json
 import pathlib
 import sys
 import time
-from functools import partial
-from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
-from agents import buffer as replay
 from agents import checkpoint
-from agents.td3 import TD3Config, TD3Params, TD3State, make_td3, seed_keys, vmap_axes
+from agents.td3 import TD3Config, TD3Params, seed_keys
+from agents.trainer import TrainConfig, make_trainer, restore_state, train_loop
 
 PROTOCOLS = {
     # protocol: (learning rate, batch, updates per episode or None = one per step)
     "online": {"lr": 3e-4, "batch": 256, "warmup_episodes": 5, "updates": None},
     "episodic": {"lr": 1e-4, "batch": 512, "warmup_episodes": 0, "updates": 1000},
 }
-
-
-@struct.dataclass
-class Carry:
-    """Per-seed training state carried from episode to episode."""
-
-    agent: TD3State
-    buffer: replay.ReplayBuffer
-    env_state: Any
-    obs: jax.Array
-    key: jax.Array
-
-
-def carry_axes() -> Carry:
-    """vmap axes: everything per seed except the shared counters (see vmap_axes)."""
-    return Carry(vmap_axes(), replay.vmap_axes(), 0, 0, 0)
-
-
-class Trainer:
-    """Builds the jitted, seed-vmapped pieces for one environment and protocol."""
-
-    def __init__(self, env, env_params, config: TD3Config, n_seeds: int):
-        self.env, self.env_params, self.config = env, env_params, config
-        self.n_seeds = n_seeds
-        self.td3 = make_td3(config)
-        space = env.action_space(env_params)
-        low = jnp.broadcast_to(jnp.asarray(space.low, jnp.float32), space.shape)
-        high = jnp.broadcast_to(jnp.asarray(space.high, jnp.float32), space.shape)
-        self.low, self.high = low, high
-        self.horizon = int(env_params.max_steps_in_episode)
-        axes = carry_axes()
-        # One program per piece, vmapped over seeds; the carry is donated so that
-        # the replay buffer is updated in place rather than copied every episode.
-        self.init = jax.jit(jax.vmap(self._init, out_axes=axes))
-
-        @partial(jax.jit, static_argnames=("mode",), donate_argnums=0)
-        def collect(carry, hp, mode):
-            fn = jax.vmap(
-                partial(self._collect, mode=mode),
-                in_axes=(axes, None),
-                out_axes=(axes, 0),
-            )
-            return fn(carry, hp)
-
-        @partial(jax.jit, static_argnames=("n_updates",), donate_argnums=0)
-        def train(carry, hp, n_updates):
-            fn = jax.vmap(
-                partial(self._train, n_updates=n_updates),
-                in_axes=(axes, None),
-                out_axes=(axes, 0),
-            )
-            return fn(carry, hp)
-
-        @partial(jax.jit, static_argnames=("n_episodes",))
-        def evaluate(agent, keys, n_episodes):
-            fn = jax.vmap(
-                partial(self._evaluate, n_episodes=n_episodes),
-                in_axes=(vmap_axes(), 0),
-            )
-            return fn(agent, keys)
-
-        self.collect, self.train, self.evaluate = collect, train, evaluate
-
-    def to_env(self, action: jax.Array) -> jax.Array:
-        """Map the unit box onto the environment's action box."""
-        return self.low + 0.5 * (action + 1.0) * (self.high - self.low)
-
-    def _init(self, key: jax.Array) -> Carry:
-        k_agent, k_env, key = jax.random.split(key, 3)
-        obs_dim, act_dim = self.config.obs_dim, self.config.action_dim
-        obs, env_state = self.env.reset(k_env, self.env_params)
-        return Carry(
-            agent=self.td3.init(k_agent),
-            buffer=replay.init(self.config.capacity, obs_dim, act_dim),
-            env_state=env_state,
-            obs=jnp.asarray(obs, jnp.float32).reshape(obs_dim),
-            key=key,
-        )
-
-    def _collect(self, carry: Carry, hp: TD3Params, mode: str):
-        """One episode length of env steps; ``mode`` is ``random`` (warm-up),
-        ``explore`` (act only; the episodic protocol) or ``online`` (one update
-        per step). Returns the carry and the summed reward.
-        """
-        td3, env, env_params = self.td3, self.env, self.env_params
-
-        def step(c: Carry, _):
-            key, k_act, k_env, k_up = jax.random.split(c.key, 4)
-            if mode == "random":
-                action = jax.random.uniform(
-                    k_act, (self.config.action_dim,), minval=-1.0, maxval=1.0
-                )
-            else:
-                action = td3.explore(c.agent, c.obs, k_act, hp)
-            obs, env_state, reward, term, trunc, info = env.step(
-                k_env, c.env_state, self.to_env(action), env_params
-            )
-            # gymnax auto-resets: the true successor is info["final_observation"].
-            transition = replay.Transition(
-                obs=c.obs,
-                action=action,
-                reward=jnp.asarray(reward, jnp.float32),
-                next_obs=jnp.asarray(info["final_observation"], jnp.float32),
-                terminated=jnp.asarray(term, bool),
-                truncated=jnp.asarray(trunc, bool),
-            )
-            buf = replay.add(c.buffer, jax.tree.map(lambda x: x[None], transition))
-            agent = c.agent
-            if mode == "online":
-                agent, _ = td3.update(agent, buf, k_up, 1, hp)
-            new = Carry(agent, buf, env_state, jnp.asarray(obs, jnp.float32), key)
-            return new, transition.reward
-
-        carry, rewards = jax.lax.scan(step, carry, None, length=self.horizon)
-        return carry, rewards.sum()
-
-    def _train(self, carry: Carry, hp: TD3Params, n_updates: int):
-        key, k_up = jax.random.split(carry.key)
-        agent, metrics = self.td3.update(carry.agent, carry.buffer, k_up, n_updates, hp)
-        return carry.replace(agent=agent, key=key), metrics["critic_loss"].mean()
-
-    def _evaluate(self, agent: TD3State, key: jax.Array, n_episodes: int):
-        """Mean undiscounted return of the deterministic policy ``pi(s)`` over
-        ``n_episodes`` fresh episodes (rewards after the first end are masked)."""
-        env, env_params = self.env, self.env_params
-
-        def episode(k):
-            k_reset, k_steps = jax.random.split(k)
-            obs, state = env.reset(k_reset, env_params)
-
-            def step(c, k_step):
-                obs, state, total, alive = c
-                a = self.td3.act(agent, jnp.asarray(obs, jnp.float32).reshape(-1))
-                obs, state, r, term, trunc, _ = env.step(
-                    k_step, state, self.to_env(a), env_params
-                )
-                total = total + jnp.where(alive, r, 0.0)
-                alive = alive & ~(term | trunc)
-                return (obs, state, total, alive), None
-
-            init = (obs, state, jnp.zeros(()), jnp.ones((), bool))
-            keys = jax.random.split(k_steps, self.horizon)
-            (_, _, total, _), _ = jax.lax.scan(step, init, keys)
-            return total
-
-        return jax.vmap(episode)(jax.random.split(key, n_episodes)).mean()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -293,11 +144,24 @@ def _history_template(n_episodes: int, n_seeds: int) -> dict:
     return {"train_return": nan.copy(), "eval_return": nan.copy()}
 
 
+def make_gymnax_trainer(env, env_params, config: TD3Config, settings: dict):
+    """The generic trainer with the auto-reset adapter, for this protocol."""
+    train_config = TrainConfig(
+        horizon=settings["horizon"],
+        n_seeds=settings["seeds"],
+        n_updates=settings["updates"],
+        warmup_episodes=settings["warmup_episodes"],
+        eval_episodes=settings["eval_episodes"],
+        auto_reset=True,
+    )
+    return make_trainer(env, env_params, config, train_config)
+
+
 def run(args: argparse.Namespace) -> dict:
     """Train, evaluate, write the plot/JSON/checkpoints; return the results dict."""
     env, env_params = make_env(args.env, args.max_steps)
     config, hp, settings = settings_from_args(args, env, env_params)
-    trainer = Trainer(env, env_params, config, args.seeds)
+    trainer = make_gymnax_trainer(env, env_params, config, settings)
     n_ep = args.episodes
     base = jax.random.PRNGKey(args.seed)
     train_key, eval_key = jax.random.fold_in(base, 0), jax.random.fold_in(base, 1)
@@ -317,47 +181,33 @@ def run(args: argparse.Namespace) -> dict:
                 json.dumps(settings[k])
             ):
                 raise SystemExit(f"--resume: setting {k!r} differs from the run's")
-        state = checkpoint.restore(args.out, state)
-        # The history is filled in place on the host: writable numpy copies.
-        state["history"] = {k: np.array(v) for k, v in state["history"].items()}
+        state = restore_state(args.out, state)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "settings.json").write_text(json.dumps(settings, indent=2))
 
-    def evaluate(carry, episode):
-        keys = seed_keys(jax.random.fold_in(eval_key, episode), args.seeds)
-        return np.asarray(
-            trainer.evaluate(carry.agent, keys, n_episodes=args.eval_episodes)
-        )
-
     progress = _progress(n_ep, state["episode"], args.no_progress)
-    t0 = time.perf_counter()
-    stop = n_ep if args.stop_after is None else min(n_ep, args.stop_after)
-    while state["episode"] < stop:
-        e, carry = state["episode"], state["carry"]
-        warm = e < settings["warmup_episodes"]
-        # The warm-up gate, on the host: the buffer size is the same for every
-        # seed, so no lax.cond inside the vmapped program (Fan et al.: train once
-        # the buffer holds one batch).
-        ready = config.ready(int(carry.buffer.size))
-        if args.protocol == "online":
-            mode = "random" if warm else ("online" if ready else "explore")
-            carry, ret = trainer.collect(carry, hp, mode=mode)
-        else:
-            mode = "random" if warm else "explore"
-            carry, ret = trainer.collect(carry, hp, mode=mode)
-            if config.ready(int(carry.buffer.size)):
-                carry, _ = trainer.train(carry, hp, n_updates=settings["updates"])
-        history = state["history"]
-        history["train_return"][e] = np.asarray(ret)
-        if (e + 1) % args.eval_every == 0 or e + 1 == n_ep:
-            history["eval_return"][e] = evaluate(carry, e + 1)
-        state = {"carry": carry, "episode": e + 1, "history": history}
-        if args.out is not None:
-            checkpoint.save(
-                args.out, state, metadata={"episode": e + 1, "settings": settings}
-            )
+
+    def on_episode(state, result):
+        e, history = result.episode - 1, state["history"]
+        history["train_return"][e] = result.logs["reward"].sum(axis=1)
+        if result.evaluation is not None:
+            history["eval_return"][e] = result.evaluation["return"]
         progress(history, e)
+
+    t0 = time.perf_counter()
+    state = train_loop(
+        trainer,
+        hp,
+        state,
+        n_episodes=n_ep,
+        eval_every=args.eval_every,
+        eval_key=eval_key,
+        run_dir=args.out,
+        metadata={"settings": settings},
+        on_episode=on_episode,
+        stop_after=args.stop_after,
+    )
     wall = time.perf_counter() - t0
 
     # The last evaluation so far (the final one unless stopped early).
@@ -459,10 +309,36 @@ def plot_curves(results: dict, path: pathlib.Path) -> pathlib.Path:
     return path
 
 
+def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """One clear line and exit status 2 for out-of-range options, before any work."""
+    at_least = {
+        "seeds": 1, "episodes": 1, "eval_every": 1, "eval_episodes": 1,
+        "max_steps": 1, "updates": 1, "batch": 1, "capacity": 1,
+        "warmup_episodes": 0, "stop_after": 1,
+    }  # fmt: skip
+    for name, low in at_least.items():
+        value = getattr(args, name)
+        if value is not None and value < low:
+            parser.error(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
+    if any(w < 1 for w in args.hidden):
+        parser.error(f"--hidden sizes must be >= 1, got {args.hidden}")
+    positive = ("lr", "tau")
+    for name in positive:
+        value = getattr(args, name)
+        if value is not None and not (np.isfinite(value) and value > 0):
+            parser.error(f"--{name} must be a finite number > 0, got {value}")
+    if not (0 <= args.gamma <= 1):
+        parser.error(f"--gamma must be in [0, 1], got {args.gamma}")
+    for name in ("explore_std", "target_noise", "noise_clip"):
+        value = getattr(args, name)
+        if not (np.isfinite(value) and value >= 0):
+            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {value}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.seeds < 1 or args.episodes < 1:
-        raise SystemExit("--seeds and --episodes must be positive")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_args(parser, args)
     results = run(args)
     per_seed = ", ".join(f"{x:.1f}" for x in results["final_eval_per_seed"])
     print(

@@ -17,6 +17,13 @@ import numpy as np
 from jaxflow.bodies import Circle, check_layout
 from jaxflow.grid import Grid
 
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(
+        x, bool
+    )
+
+
 #: Largest Courant number ``max speed * dt / h`` the Heun + QUICK step is allowed.
 CFL_LIMIT = 1.0
 
@@ -47,6 +54,30 @@ class FlowConfig:
     name: str = "custom"
 
     def __post_init__(self):
+        if isinstance(self.bodies, list):  # a list is accepted, stored hashable
+            object.__setattr__(self, "bodies", tuple(self.bodies))
+        if not isinstance(self.bodies, tuple) or not all(
+            isinstance(b, Circle) for b in self.bodies
+        ):
+            raise ValueError(
+                "FlowConfig.bodies must be a tuple of Circle, got "
+                f"{type(self.bodies).__name__}"
+            )
+        for name in ("length", "height", "mask_width"):
+            value = getattr(self, name)
+            if not (_is_number(value) and math.isfinite(value) and value > 0):
+                raise ValueError(
+                    f"FlowConfig.{name} must be a finite number > 0, got {value!r}"
+                )
+        if not (_is_number(self.max_rotation) and math.isfinite(self.max_rotation)):
+            raise ValueError(
+                "FlowConfig.max_rotation must be a finite number >= 0, got "
+                f"{self.max_rotation!r}"
+            )
+        if not (_is_number(self.kappa) and 0 <= self.kappa <= 1):
+            raise ValueError(f"FlowConfig.kappa must be in [0, 1], got {self.kappa!r}")
+        if not (_is_number(self.u_in) and math.isfinite(self.u_in)):
+            raise ValueError(f"FlowConfig.u_in must be finite, got {self.u_in!r}")
         if not (
             isinstance(self.re, (int, float)) and math.isfinite(self.re) and self.re > 0
         ):
@@ -60,13 +91,15 @@ class FlowConfig:
                 "FlowConfig.cells_per_d must be a positive integer, got "
                 f"{self.cells_per_d!r}"
             )
-        if not (math.isfinite(self.dt) and self.dt > 0):
+        if not (_is_number(self.dt) and math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"FlowConfig.dt must be positive, got {self.dt!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(
                 f"FlowConfig.dtype must be 'float32' or 'float64', got {self.dtype!r}"
             )
-        if self.eta is not None and not self.eta > 0:
+        if self.eta is not None and not (
+            _is_number(self.eta) and math.isfinite(self.eta) and self.eta > 0
+        ):
             raise ValueError(
                 f"FlowConfig.eta must be positive or None, got {self.eta!r}"
             )

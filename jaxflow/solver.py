@@ -152,7 +152,13 @@ def make_step(config: FlowConfig, *, advection=None, pressure_solver=None):
     advance = heun if config.projections == 2 else heun_lagged_pressure
 
     def step(state: FlowState, rotation):
-        rotation = jnp.broadcast_to(jnp.asarray(rotation, dtype), (n_bodies,))
+        rotation = jnp.asarray(rotation, dtype)
+        if rotation.shape not in ((), (n_bodies,)):  # shapes are static: no trace cost
+            raise ValueError(
+                f"rotation must be a scalar or hold one rate per body ({n_bodies}), "
+                f"got shape {rotation.shape}"
+            )
+        rotation = jnp.broadcast_to(rotation, (n_bodies,))
         u, v, p, total = advance(state, rotation)
         forces = Forces(total=total, pressure=pressure_force(pen, p, h))
         new = FlowState(u, v, p, state.t + jnp.asarray(dt, state.t.dtype), state.n + 1)

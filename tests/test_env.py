@@ -12,6 +12,8 @@ from jaxflow.envs.cylinders import (
     check_info,
     make_cylinder_env,
     reward,
+    skin_friction_coefficient,
+    uncontrolled_mean_cd,
 )
 from jaxflow.envs.wrappers import KalmanFilterObservation
 from jaxflow.filters import KalmanParams
@@ -149,7 +151,7 @@ def test_published_code_order_and_pressure_force(tmp_path, env):
             1.0,
             0.5,
             (-3.0, 3.0),
-            EnvParams(power_weight=1.0, cd0=1.4),
+            EnvParams(power_weight=1.0, cd0=1.4, c_f=0.0097),
             0.4 - 0.0097 * np.pi * 0.125 * 54.0,
         ),
     ],
@@ -157,6 +159,32 @@ def test_published_code_order_and_pressure_force(tmp_path, env):
 def test_rewards_against_hand_computed_values(cd, cl, eps, params, expected):
     r = reward(jnp.float32(cd), jnp.float32(cl), jnp.array(eps, jnp.float32), params)
     assert float(r) == pytest.approx(expected, rel=1e-5)
+
+
+def test_skin_friction_follows_the_reynolds_number(env):
+    # Fan et al.: C_f = 0.027 / Re_d^(1/7) = 0.0097 at the tank's Re_d = 1270; the
+    # simulation's Re_D = 500 (Re_d = 62.5) gives 0.0150.
+    assert skin_friction_coefficient(1270.0) == pytest.approx(0.0097, abs=5e-5)
+    assert skin_friction_coefficient(62.5) == pytest.approx(0.0150, abs=5e-5)
+    assert EnvParams().c_f == pytest.approx(0.0097, abs=5e-5)
+    # The tiny flow runs at Re_D = 100 with d/D = 0.125: Re_d = 12.5.
+    assert env.default_params.c_f == pytest.approx(0.027 / 12.5 ** (1 / 7), rel=1e-9)
+    assert env.default_params.d_ratio == pytest.approx(0.125)
+    with pytest.raises(ValueError, match="Re_d"):
+        skin_friction_coefficient(0.0)
+
+
+def test_uncontrolled_mean_cd_matches_a_zero_action_rollout(env):
+    cd0 = uncontrolled_mean_cd(env, duration=0.2)
+    _, state = env.reset(jax.random.key(0))
+    step = jax.jit(env.step)
+    cds = []
+    for _ in range(5):  # 5 actions x 4 steps x dt 0.01 = 0.2 D/U
+        _, state, _, _, _, info = step(jax.random.key(0), state, jnp.zeros(2))
+        cds.append(float(info["cd"]))
+    assert cd0 == pytest.approx(np.mean(cds), rel=1e-4)
+    with pytest.raises(ValueError, match="duration"):
+        uncontrolled_mean_cd(env, duration=float("nan"))
 
 
 def test_kalman_wrapper_filters_and_recomputes_reward(env):

@@ -52,10 +52,14 @@ class CylinderTask:
                 "CylinderTask.steps_per_action must be a positive integer, got "
                 f"{self.steps_per_action!r}"
             )
-        if not self.t_end > self.t_start >= 0:
+        finite = all(
+            isinstance(t, int | float) and math.isfinite(t)
+            for t in (self.t_start, self.t_end)
+        )
+        if not (finite and self.t_end > self.t_start > 0):
             raise ValueError(
-                f"CylinderTask needs 0 <= t_start < t_end, got {self.t_start}, "
-                f"{self.t_end}"
+                "CylinderTask needs finite 0 < t_start < t_end (control starts from "
+                f"a developed wake), got t_start={self.t_start!r}, t_end={self.t_end!r}"
             )
         if self.force not in ("total", "pressure"):
             raise ValueError(
@@ -90,16 +94,83 @@ class CylinderTask:
         return dataclasses.replace(self, **changes)
 
 
-class EnvParams(NamedTuple):
-    """Traced parameters of the task (each can be vmapped or differentiated)."""
+#: Reynolds number of the control cylinders in the paper's tank: Re_D 10,160 x d/D.
+TANK_RE_D_SMALL = 10_160 * 0.125
+
+
+def skin_friction_coefficient(re_small: float) -> float:
+    """``C_f = 0.027 / Re_d^(1/7)``, the turbulent flat-plate skin friction that Fan et
+    al. (2020, eq. for eta) use for the control cylinders' spin power, at the control
+    cylinders' Reynolds number ``Re_d = Re_D d / D``.
+
+    The paper's 0.0097 is this at the tank's Re_d = 1270; at the simulation's Re_D 500
+    (Re_d 62.5) the same formula gives 0.0150.
+    """
+    re_small = float(re_small)
+    if not (math.isfinite(re_small) and re_small > 0):
+        raise ValueError(f"Re_d must be positive and finite, got {re_small!r}")
+    return 0.027 / re_small ** (1.0 / 7.0)
+
+
+class _EnvParams(NamedTuple):
+    """Traced parameters of the task (each can be vmapped or differentiated).
+
+    ``c_f`` defaults to the tank's value; ``CylinderEnv.default_params`` sets it from
+    the flow's Reynolds number (:func:`skin_friction_coefficient`). ``cd0`` is the
+    uncontrolled mean drag in eta; 0 (the default) is the published code's reward,
+    which drops it: set it to :func:`uncontrolled_mean_cd` for the paper's eta.
+    """
 
     eps_max: float = 5.0
     cl_weight: float = 0.1
     power_weight: float = 0.0
-    cd0: float = 0.0  # the uncontrolled mean Cd; 0 reproduces the published code's eta
-    c_f: float = 0.0097
+    cd0: float = 0.0
+    c_f: float = skin_friction_coefficient(TANK_RE_D_SMALL)
     d_ratio: float = 0.125
     obs_noise: float = 0.0  # std of Gaussian sensor noise added to (Cd, Cl)
+
+
+#: (low, low inclusive?) bounds of each EnvParams field, checked on Python numbers.
+_ENV_BOUNDS = {
+    "eps_max": (0.0, True),
+    "cl_weight": (0.0, True),
+    "power_weight": (0.0, True),
+    "c_f": (0.0, True),
+    "d_ratio": (0.0, False),
+    "obs_noise": (0.0, True),
+}
+
+
+class EnvParams(_EnvParams):
+    """Traced parameters of the task; see ``_EnvParams`` for the fields.
+
+    Python numbers are validated on construction (a negative ``eps_max`` would flip
+    the sign convention silently); arrays and tracers pass unchecked, so the params
+    still vmap and differentiate.
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, *args, **kwargs):
+        self = super().__new__(cls, *args, **kwargs)
+        for name, value in zip(self._fields, self, strict=True):
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                continue
+            low, inclusive = _ENV_BOUNDS.get(name, (None, True))
+            ok = math.isfinite(value)
+            if ok and low is not None:
+                ok = value >= low if inclusive else value > low
+            if ok and name == "power_weight":
+                ok = value <= 1.0
+            if not ok:
+                bound = "" if low is None else (f" >= {low:g}" if inclusive
+                                                else f" > {low:g}")
+                if name == "power_weight":
+                    bound = " in [0, 1]"
+                raise ValueError(
+                    f"EnvParams.{name} must be a finite number{bound}, got {value!r}"
+                )
+        return self
 
 
 class EnvState(NamedTuple):
@@ -139,7 +210,13 @@ class CylinderEnv:
 
     @property
     def default_params(self) -> EnvParams:
-        return EnvParams(eps_max=min(5.0, self.task.flow.max_rotation))
+        flow = self.task.flow
+        d_ratio = flow.bodies[1].d / flow.bodies[0].d
+        return EnvParams(
+            eps_max=min(5.0, flow.max_rotation),
+            c_f=skin_friction_coefficient(flow.re * d_ratio),
+            d_ratio=d_ratio,
+        )
 
     @property
     def num_actions(self) -> int:
@@ -265,6 +342,36 @@ def make_cylinder_env(
     task = CylinderTask() if task is None else task
     wake, coeffs = prepare_wake(task, progress=progress, directory=directory)
     return CylinderEnv(task, wake, coeffs)
+
+
+def uncontrolled_mean_cd(env: CylinderEnv, duration: float = 10.0) -> float:
+    """Mean drag of the main cylinder with the control cylinders at rest, over
+    ``duration`` D/U from the developed wake: Cd0 of Fan et al.'s eta.
+
+    Uses the task's force (total or pressure-only) and time step; one compiled scan.
+    """
+    if not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be positive and finite, got {duration!r}")
+    task = env.task
+    n = max(1, round(duration / task.flow.dt))
+    step = make_step(task.flow)
+    rotation = jnp.zeros(len(task.flow.bodies), env.wake.u.dtype)
+
+    @jax.jit
+    def run(flow):
+        def body(flow, _):
+            flow, forces = step(flow, rotation)
+            f = forces.total if task.force == "total" else forces.pressure
+            return flow, f[0, 0]
+
+        return jax.lax.scan(body, flow, None, length=n)[1]
+
+    fx = np.asarray(run(env.wake))
+    if not np.isfinite(fx).all():
+        from jaxflow.solver import SolverBlowUp
+
+        raise SolverBlowUp("the uncontrolled flow blew up while measuring Cd0")
+    return float(2.0 * fx.mean())
 
 
 def check_info(info) -> None:
