@@ -215,6 +215,18 @@ class Trainer(NamedTuple):
     to_env: Callable
 
 
+def seed_vmapped_update(td3, n_updates: int) -> Callable:
+    """``(agents, buffers, keys, hp) -> (agents, metrics)``: ``n_updates`` critic
+    updates for a stack of seeds, each with its own buffer and key, the critic-step
+    counter and the buffer counters shared (``vmap_axes``), so the policy-delay branch
+    stays a real branch. The trainer's ``update`` and the TD3 benchmark both use it."""
+    return jax.vmap(
+        lambda agent, buf, key, hp: td3.update(agent, buf, key, n_updates, hp),
+        in_axes=(vmap_axes(), replay.vmap_axes(), 0, None),
+        out_axes=(vmap_axes(), 0),
+    )
+
+
 def _box(space, dim):
     low = jnp.broadcast_to(jnp.asarray(space.low, jnp.float32), (dim,))
     high = jnp.broadcast_to(jnp.asarray(space.high, jnp.float32), (dim,))
@@ -337,10 +349,12 @@ def make_trainer(
     def store_one(c: Carry, transitions):
         return c.replace(buffer=replay.add(c.buffer, transitions))
 
-    def update_one(c: Carry, hp: TD3Params):
-        key, k_up = jax.random.split(c.key)
-        agent, metrics = td3.update(c.agent, c.buffer, k_up, config.n_updates, hp)
-        return c.replace(agent=agent, key=key), metrics["critic_loss"].mean()
+    seeds_update = seed_vmapped_update(td3, config.n_updates or 1)
+
+    def update_all(c: Carry, hp: TD3Params):
+        keys = jax.vmap(jax.random.split)(c.key)
+        agent, metrics = seeds_update(c.agent, c.buffer, keys[:, 1], hp)
+        return c.replace(agent=agent, key=keys[:, 0]), metrics["critic_loss"].mean(1)
 
     def eval_begin_one(key):
         def episode(k):
@@ -387,10 +401,7 @@ def make_trainer(
     store = jax.jit(
         jax.vmap(store_one, in_axes=(axes, 0), out_axes=axes), donate_argnums=0
     )
-    update = jax.jit(
-        jax.vmap(update_one, in_axes=(axes, None), out_axes=(axes, 0)),
-        donate_argnums=0,
-    )
+    update = jax.jit(update_all, donate_argnums=0)
     evaluate_begin = jax.jit(jax.vmap(eval_begin_one))
     evaluate = jax.jit(
         jax.vmap(eval_one, in_axes=(vmap_axes(), 0, None)), donate_argnums=1

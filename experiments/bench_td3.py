@@ -37,6 +37,7 @@ import numpy as np
 
 from agents import buffer as replay
 from agents.td3 import TD3Config, TD3Params, make_td3, seed_keys, vmap_axes
+from agents.trainer import seed_vmapped_update
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -264,13 +265,9 @@ def run(args: argparse.Namespace) -> dict:
     bufs = jax.jit(
         jax.vmap(lambda k: _random_buffer(k, config), out_axes=replay.vmap_axes())
     )(keys)
-    vupdate = jax.jit(
-        jax.vmap(
-            lambda s, b, k: td3.update(s, b, k, n, hp)[0],
-            in_axes=(vmap_axes(), replay.vmap_axes(), 0),
-            out_axes=vmap_axes(),
-        )
-    )
+    # The trainer's own seed-vmapped update (agents.trainer).
+    seeds_update = seed_vmapped_update(td3, n)
+    vupdate = jax.jit(lambda s, b, k: seeds_update(s, b, k, hp)[0])
     fns = {
         "single": lambda: update(state, buf, key),
         "matmul_chain": lambda: chain(*chain_args),

@@ -2,6 +2,7 @@
 
 python -m experiments.benchmark solver --json solver.json
 python -m experiments.benchmark td3 --json td3.json
+python -m experiments.benchmark train --json train.json
 """
 
 from __future__ import annotations
@@ -198,6 +199,72 @@ def bench_solver(args) -> dict:
     return result
 
 
+def bench_train(args) -> dict:
+    """The main job's wall time: ``--seeds`` vmapped seeds x ``--episodes`` episodes of
+    the paper's drag task, and the per-seed cost of those seeds against one seed over
+    the first ``--compare-episodes`` episodes, measured in the same process.
+
+    Each episode's wall time is the trainer's (acting in chunks, storing, the 1000
+    updates once the buffer holds a batch, the checkpoint and the records); the first
+    episode includes compilation, so the cost ratio uses episodes 2 and on.
+    """
+    import tempfile
+
+    from experiments.flow_control import Settings, read_metrics, run
+
+    base = Settings(
+        preset=args.preset,
+        projections=args.projections,
+        t_end=args.t_end,
+        cells_per_d=args.cells_per_d,
+    )
+    if args.compare_episodes < 2:
+        raise SystemExit("--compare-episodes must be >= 2 (episode 1 compiles)")
+
+    def timed(seeds, episodes):
+        with tempfile.TemporaryDirectory() as tmp:
+            s = base.replace(seeds=seeds, episodes=episodes)
+            t0 = time.perf_counter()
+            run(s, pathlib.Path(tmp) / "run", progress=False)
+            total = time.perf_counter() - t0
+            rows = read_metrics(pathlib.Path(tmp) / "run" / "metrics.csv")
+        per_episode = [r["wall_s"] for r in rows if r["seed"] == 0]
+        return total, per_episode
+
+    print(f"train: {args.preset}, projections {args.projections}, t_end {args.t_end}")
+    one_total, one = timed(1, args.compare_episodes)
+    print(f"  1 seed, {args.compare_episodes} episodes: {one_total:.1f} s "
+          f"(episodes {[round(x, 1) for x in one]})")
+    many_total, many = timed(args.seeds, args.episodes)
+    print(f"  {args.seeds} seeds, {args.episodes} episodes: {many_total:.1f} s "
+          f"= {many_total / 60:.2f} min (episodes {[round(x, 1) for x in many]})")
+    k = args.compare_episodes
+    ratio = (np.mean(many[1:k]) / args.seeds) / np.mean(one[1:k])
+    result = {
+        "preset": args.preset,
+        "projections": args.projections,
+        "t_end": args.t_end,
+        "seeds": args.seeds,
+        "episodes": args.episodes,
+        "one_seed_total_s": one_total,
+        "one_seed_episode_s": one,
+        "many_total_s": many_total,
+        "many_episode_s": many,
+        "per_seed_cost_ratio": float(ratio),
+        "targets": {
+            f"{args.seeds} seeds x {args.episodes} episodes <= 15 min": many_total
+            <= 900,
+            "per-seed cost ratio <= 1.1": ratio <= 1.1,
+        },
+        "machine": machine(),
+    }
+    print(f"  per-seed cost of {args.seeds} vmapped seeds / 1 seed (episodes 2-{k}): "
+          f"{ratio:.3f}")
+    for name, ok in result["targets"].items():
+        print(f"  target {name}: {'met' if ok else 'NOT met'}")
+    return result
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m experiments.benchmark")
     sub = p.add_subparsers(dest="what", required=True)
@@ -218,6 +285,15 @@ def main(argv=None):
         bench_td3.add_arguments(t)
         if not any(a.dest == "json" for a in t._actions):
             t.add_argument("--json", type=pathlib.Path)
+    tr = sub.add_parser("train", help="the main job: seeds x episodes, and 1 seed")
+    tr.add_argument("--seeds", type=int, default=5)
+    tr.add_argument("--episodes", type=int, default=10)
+    tr.add_argument("--compare-episodes", type=int, default=3)
+    tr.add_argument("--preset", default="paper")
+    tr.add_argument("--projections", type=int, default=2)
+    tr.add_argument("--t-end", type=float, default=130.0)
+    tr.add_argument("--cells-per-d", type=int, default=24)
+    tr.add_argument("--json", type=pathlib.Path)
     args = p.parse_args(argv)
     for name in ("repeats", "steps", "actions", "updates", "batch", "seeds",
                  "capacity", "episodes"):
@@ -228,6 +304,8 @@ def main(argv=None):
         result = bench_solver(args)
     elif args.what == "env":
         result = bench_env(args)
+    elif args.what == "train":
+        result = bench_train(args)
     else:
         result = bench_td3.run(args)
     if getattr(args, "json", None):

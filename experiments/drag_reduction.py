@@ -168,6 +168,23 @@ def check_args(args) -> None:
         raise SettingsError(f"--stop-after must be >= 1, got {args.stop_after}")
 
 
+def settings_for_resume(run_dir, given, defaults):
+    """The run folder's settings, with any option given on the command line checked
+    against them: ``--resume RUN_DIR`` alone continues the run as it was started; an
+    option that contradicts the stored run is refused, naming the setting."""
+    from experiments.flow_control import SettingsError, settings_from_run
+
+    stored = settings_from_run(run_dir)
+    a, b, d = stored.to_dict(), given.to_dict(), defaults.to_dict()
+    for k in a:
+        if k != "case" and b[k] != d[k] and b[k] != a[k]:
+            raise SettingsError(
+                f"--resume: setting {k!r} is {a[k]!r} in the run folder but "
+                f"{b[k]!r} here"
+            )
+    return stored
+
+
 def main(
     argv=None, *, build_settings=settings_from_args, parser=None, describe=None
 ) -> int:
@@ -179,6 +196,10 @@ def main(
     try:
         check_args(args)
         settings = build_settings(args)
+        if args.resume is not None:
+            check_run_dir(args.resume, resume=True)
+            defaults = build_settings(parser.parse_args([]))
+            settings = settings_for_resume(args.resume, settings, defaults)
         run_dir = args.resume or args.run_dir or default_run_dir(settings)
         check_run_dir(run_dir, resume=args.resume is not None)
         settings.task()  # validates the flow configuration before any compile

@@ -9,57 +9,45 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import serialization
+from probe_env import ProbeEnv, ProbeParams
 
 from agents import buffer as replay
 from agents import checkpoint
-from agents.td3 import TD3Config, TD3Params, make_td3
+from agents.td3 import TD3Config, TD3Params, seed_keys
+from agents.trainer import TrainConfig, make_trainer, train_loop
 
 CFG = TD3Config(obs_dim=2, action_dim=1, hidden=(16, 16), batch_size=32, capacity=100)
-TD3 = make_td3(CFG)
 HP = TD3Params(learning_rate=1e-3)
 T = 20  # steps per probe episode
+# The generic trainer, one seed, on a linear probe: s' = 0.9 s + 0.1 a, r = -|s'|^2.
+TRAINER = make_trainer(
+    ProbeEnv(T, obs_dim=2, action_dim=1),
+    ProbeParams(),
+    CFG,
+    TrainConfig(horizon=T, n_seeds=1, n_updates=10),
+)
+TD3 = TRAINER.td3
 
 
-@jax.jit
-def _collect(state, buf, key):
-    """One episode of a linear probe system s' = 0.9 s + 0.1 a, r = -|s'|^2."""
-    k_reset, k_steps = jax.random.split(key)
-
-    def step(obs, k):
-        a = TD3.explore(state, obs, k, HP)
-        nxt = 0.9 * obs + 0.1 * a
-        return nxt, (obs, a, -jnp.sum(nxt**2), nxt)
-
-    obs0 = jax.random.normal(k_reset, (CFG.obs_dim,))
-    _, (obs, act, rew, nxt) = jax.lax.scan(step, obs0, jax.random.split(k_steps, T))
-    last = jnp.arange(T) == T - 1
-    batch = replay.Transition(obs, act, rew, nxt, jnp.zeros(T, bool), last)
-    return replay.add(buf, batch)
-
-
-_update = jax.jit(TD3.update, static_argnames="n_updates")
-
-
-def _run(carry, episodes):
-    """Host loop: collect, then train once the buffer holds a batch (the gate)."""
-    for _ in range(episodes):
-        state, buf, key, episode = carry
-        key, k_collect, k_update = jax.random.split(key, 3)
-        buf = _collect(state, buf, k_collect)
-        if CFG.ready(buf.size):
-            state, _ = _update(state, buf, k_update, 10, HP)
-        carry = (state, buf, key, episode + 1)
-    return carry
+def _run(state, episodes):
+    """The trainer's host loop: act, store, update once the buffer holds a batch."""
+    return train_loop(TRAINER, HP, state, n_episodes=state["episode"] + episodes)
 
 
 def _fresh(seed=0):
-    key = jax.random.PRNGKey(seed)
-    return (TD3.init(key), replay.init(CFG.capacity, 2, 1), key, 0)
+    keys = seed_keys(jax.random.PRNGKey(seed), 1)
+    return {"carry": TRAINER.init(keys), "episode": 0, "history": {}}
+
+
+def _one_seed(tree):
+    """Seed 0's slice; the shared (unbatched) counters stay as they are."""
+    return jax.tree.map(lambda x: x[0] if x.ndim else x, tree)
 
 
 def test_roundtrip_is_exact_and_typed_keys_survive(tmp_path):
-    state, buf, _, _ = _fresh()
-    buf = _collect(state, buf, jax.random.PRNGKey(3))
+    carry = _run(_fresh(), 1)["carry"]
+    state, buf = _one_seed(carry.agent), _one_seed(carry.buffer)
+    assert int(buf.size) == T
     tree = {
         "agent": state,
         "buffer": buf,
@@ -124,12 +112,16 @@ def test_resume_is_bit_identical(tmp_path):
     half = _run(_fresh(), 3)
     checkpoint.save(tmp_path, half)
     resumed = _run(checkpoint.restore(tmp_path, _fresh(seed=123)), 3)
-    assert resumed[3] == straight[3] == 6
+    assert resumed["episode"] == straight["episode"] == 6
     # Every parameter, moment, buffer slot, key and counter matches exactly.
     chex.assert_trees_all_equal(resumed, straight)
     obs = jax.random.normal(jax.random.PRNGKey(1), (64, 2))
-    np.testing.assert_array_equal(TD3.act(resumed[0], obs), TD3.act(straight[0], obs))
-    assert int(straight[0].step) == 50  # gated: updates from episode 2 (40 >= 32)
+    agent = _one_seed(resumed["carry"].agent)
+    np.testing.assert_array_equal(
+        TD3.act(agent, obs), TD3.act(_one_seed(straight["carry"].agent), obs)
+    )
+    # Gated: updates after episodes 2 to 6 (40 >= 32 transitions), 10 each.
+    assert int(straight["carry"].agent.step) == 50
 
 
 @pytest.mark.slow

@@ -254,6 +254,10 @@ def test_resume_refuses_other_settings_naming_the_field(cache, tmp_path, capsys)
         )
     assert err.value.code == 2
     assert "'learning_rate'" in capsys.readouterr().err
+    # --resume alone takes the stored settings (a finished run: redraws, trains no more)
+    assert drag_reduction.main(["--resume", str(run_dir), "--no-progress"]) == 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["settings"]["cells_per_d"] == 8 and summary["episodes_done"] == 1
     with pytest.raises(SystemExit):  # a second run into the same folder
         drag_reduction.main([*SMALL, "--episodes", "1", "--run-dir", str(run_dir)])
 
