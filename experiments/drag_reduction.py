@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 import time
@@ -205,7 +206,7 @@ def main(
         settings.task()  # validates the flow configuration before any compile
     except SettingsError as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
-    if args.distributed:
+    if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
         import jax
 
         jax.distributed.initialize()

@@ -197,3 +197,30 @@ def all_figures(run_dir, settings, times, ref=None, cd0=None):
     if settings.reward == "power":
         out.append(power_gain(run_dir, settings, cd0, ref))
     return [p for p in out if p is not None]
+
+
+def compare_runs(run_dirs, labels, ref=None, path=None, title=""):
+    """Learning curves of several runs (mean over seeds, +-1 std over seeds) on one
+    figure: Cd and Cl over t >= t_start + 5 against episodes (the Kalman ablation)."""
+    plt = _plt()
+    fig, (ax_cd, ax_cl) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    for i, (run_dir, label) in enumerate(zip(run_dirs, labels, strict=True)):
+        episodes, t = _table(pathlib.Path(run_dir))
+        for ax, q in ((ax_cd, "cd"), (ax_cl, "cl")):
+            x = t[f"{q}_late_mean"]
+            m, s = x.mean(axis=1), x.std(axis=1)
+            ax.plot(episodes, m, "o-", color=f"C{i}", label=label)
+            ax.fill_between(episodes, m - s, m + s, color=f"C{i}", alpha=0.2)
+    if ref is not None:
+        ax_cd.axhline(ref["cd0"], color="k", ls="--", lw=1, label="Cd0")
+        ax_cd.axhline(ref["best"]["cd"], color="C3", ls="--", lw=1, label="Cd*")
+    ax_cd.set_ylabel("Cd (true, t ≥ t_start + 5)")
+    ax_cl.set_ylabel("Cl")
+    ax_cl.set_xlabel("episode")
+    ax_cd.legend(fontsize=8)
+    ax_cd.set_title(title)
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path

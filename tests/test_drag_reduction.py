@@ -357,3 +357,25 @@ def test_two_forced_cpu_devices_share_the_seeds(cache, tmp_path):
     assert len(config["devices"]) == 2
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
     assert len(rows) == 4 and all(np.isfinite(float(r["cd_all_mean"])) for r in rows)
+
+
+def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys):
+    from experiments import kalman_ablation
+
+    out = tmp_path / "ablation"
+    args = [*SMALL, "--episodes", "2", "--seeds", "2", "--sensor-noise", "1.0"]
+    assert kalman_ablation.main([*args, "--out", str(out)]) == 0
+    result = json.loads((out / "ablation.json").read_text())
+    assert [c["case"] for c in result["cases"]] == ["I", "II", "III"]
+    assert (out / "ablation.png").is_file()
+    expected = {
+        "I": ("drag-lift", "kalman"),
+        "II": ("drag-lift", "none"),
+        "III": ("drag", "kalman"),
+    }
+    for case, (reward, filt) in expected.items():
+        config = json.loads((out / f"case-{case}" / "config.json").read_text())
+        assert (config["settings"]["reward"], config["settings"]["filter"]) == (
+            reward, filt)
+        assert config["settings"]["sensor_noise"] == 1.0
+    assert "| III |" in capsys.readouterr().out
