@@ -1,5 +1,6 @@
 """The generic seed-vmapped trainer (agents.trainer) on a probe environment."""
 
+import functools
 import json
 import os
 import pathlib
@@ -33,6 +34,7 @@ TD3_CFG = TD3Config(
 HP = TD3Params(learning_rate=1e-3)
 
 
+@functools.cache  # one trainer (and its compiled programs) per configuration
 def make(n_seeds=2, chunk=None, params=None, **kw):
     cfg = TrainConfig(
         horizon=H, n_seeds=n_seeds, chunk=chunk, n_updates=5, log_keys=("s0",), **kw
