@@ -529,7 +529,7 @@ def run(
     that many episodes (for tests of resume).
     """
     from agents import checkpoint
-    from agents.trainer import restore_state, train_loop
+    from agents.trainer import train_loop
 
     run_dir = pathlib.Path(run_dir)
     check_run_dir(run_dir, resume)
@@ -539,7 +539,7 @@ def run(
     exp = Experiment(settings, progress=progress, cache=cache)
     state = exp.initial_state()
     if resume and checkpoint.exists(run_dir):
-        state = restore_state(run_dir, state)
+        state = _restore(run_dir, state)
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {
         "settings": settings.to_dict(),
@@ -613,6 +613,25 @@ def run(
     ]
     _atomic_text(run_dir / "summary.json", json.dumps(results, indent=2))
     return results
+
+
+def _restore(run_dir: pathlib.Path, template: dict) -> dict:
+    """The checkpointed state; metrics columns added since the run was written are
+    filled with NaN for its finished episodes (their other records are untouched)."""
+    from flax import serialization
+
+    from agents import checkpoint
+    from agents.trainer import restore_state
+
+    raw = serialization.msgpack_restore((run_dir / checkpoint.FILENAME).read_bytes())
+    saved = set(raw.get("history", {}))
+    missing = {k: v for k, v in template["history"].items() if k not in saved}
+    template = dict(
+        template, history={k: v for k, v in template["history"].items() if k in saved}
+    )
+    state = restore_state(run_dir, template)
+    state["history"].update(missing)
+    return state
 
 
 def summarise(settings: Settings, exp: Experiment, state: dict, ref, wall) -> dict:
