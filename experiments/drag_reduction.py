@@ -234,6 +234,11 @@ def print_summary(results: dict) -> None:
         f"{results['episodes_done']} episodes; last episode's mean Cd over "
         f"t >= t_start + 5, per seed: [{per_seed}]; run folder {results['run_dir']}"
     )
+    print(
+        f"wall time of the episodes {results['wall_s_episodes']:.0f} s "
+        f"({results['wall_s_episodes'] / 60:.1f} min; this invocation "
+        f"{results['wall_s_this_invocation']:.0f} s)"
+    )
     ref = results.get("reference")
     if ref:
         first = ref["first_episode_reaching_95"]
