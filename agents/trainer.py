@@ -451,6 +451,17 @@ class EpisodeResult(NamedTuple):
     wall_s: float
 
 
+def host(x):
+    """A host numpy copy of ``x``; an array spread over several processes (multi-host,
+    after ``jax.distributed.initialize()``) is first gathered from all of them, so
+    every process must call this together."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
 def _concat_chunks(chunks, horizon):
     """Join per-chunk outputs along the step axis (1) and drop the padding."""
     return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1)[:, :horizon], *chunks)
@@ -459,12 +470,12 @@ def _concat_chunks(chunks, horizon):
 def _check_failure(logs, episode, start, chunk_len):
     if "failed" not in logs:
         return
-    failed = np.asarray(logs["failed"])
+    failed = host(logs["failed"])
     if not failed.any():
         return
     seeds, steps = np.nonzero(failed)
     seed, step = int(seeds[0]), int(steps[0])
-    t = float(np.asarray(logs["time"])[seed, step]) if "time" in logs else None
+    t = float(host(logs["time"])[seed, step]) if "time" in logs else None
     where = f" at t = {t:.4f} D/U" if t is not None else ""
     raise SolverBlowUp(
         f"the flow solution blew up in seed {seed}, episode {episode}, step "
@@ -506,10 +517,10 @@ def run_episode(
         chunks.append((transitions, logs))
         if on_chunk is not None:  # the chunk's real steps, without the padding
             valid = min(length, cfg.horizon - start)
-            on_chunk(j, jax.tree.map(lambda x, v=valid: np.asarray(x)[:, :v], logs))
+            on_chunk(j, jax.tree.map(lambda x, v=valid: host(x)[:, :v], logs))
     transitions, logs = _concat_chunks(chunks, cfg.horizon)
-    logs = jax.tree.map(np.asarray, logs)
-    logs["action"] = np.asarray(transitions.action)
+    logs = jax.tree.map(host, logs)
+    logs["action"] = host(transitions.action)
     if not cfg.auto_reset and (logs["ended"][:, :-1].any()):
         raise RuntimeError(
             "the environment ended an episode before the horizon of "
@@ -520,7 +531,7 @@ def run_episode(
     critic_loss = np.full(cfg.n_seeds, np.nan, np.float32)
     if not cfg.online and trainer.td3_config.ready(int(carry.buffer.size)):
         carry, loss = update(trainer, carry, hp)
-        critic_loss = np.asarray(loss)
+        critic_loss = host(loss)
     return carry, logs, critic_loss
 
 
@@ -551,12 +562,10 @@ def evaluate(trainer: Trainer, agent: TD3State, key, on_chunk=None) -> dict:
         if on_chunk is not None:
             on_chunk(j, None)
     logs = jax.tree.map(
-        lambda *xs: np.concatenate([np.asarray(x) for x in xs], axis=2)[
-            :, :, : cfg.horizon
-        ],
+        lambda *xs: np.concatenate([host(x) for x in xs], axis=2)[:, :, : cfg.horizon],
         *chunks,
     )
-    return {"return": np.asarray(ec.total).mean(axis=1), "logs": logs}
+    return {"return": host(ec.total).mean(axis=1), "logs": logs}
 
 
 def train_loop(
@@ -615,7 +624,12 @@ def train_loop(
             on_episode(state, result)
         if run_dir is not None:
             meta = dict(metadata or {}, episode=e + 1)
-            checkpoint.save(run_dir, state, metadata=meta)
+            if jax.process_count() == 1:
+                checkpoint.save(run_dir, state, metadata=meta)
+            else:  # every process gathers; the first one writes
+                gathered = jax.tree.map(host, state)
+                if jax.process_index() == 0:
+                    checkpoint.save(run_dir, gathered, metadata=meta)
     return state
 
 

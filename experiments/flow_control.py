@@ -371,9 +371,11 @@ class Experiment:
         """Seed ``seed``'s flow state at the end of the last episode."""
         import jax
 
+        from agents.trainer import host
+
         env_state = carry.env_state
         env_state = getattr(env_state, "env", env_state)  # under the Kalman wrapper
-        return jax.tree.map(lambda x: np.asarray(x[seed]), env_state.flow)
+        return jax.tree.map(lambda x: host(x)[seed], env_state.flow)
 
 
 # -- records -------------------------------------------------------------------------
@@ -528,6 +530,8 @@ def run(
     for bit as if it had never stopped (settings must match). ``stop_after`` ends after
     that many episodes (for tests of resume).
     """
+    import jax
+
     from agents import checkpoint
     from agents.trainer import train_loop
 
@@ -554,7 +558,7 @@ def run(
         "capacity": exp.td3_config.capacity,
         **environment_info(),
     }
-    if not resume:
+    if not resume and jax.process_index() == 0:
         _atomic_text(run_dir / "config.json", json.dumps(config, indent=2))
     _, eval_key = exp.keys()
     t_late = settings.t_start + 5.0
@@ -570,6 +574,12 @@ def run(
         h["wall_s"][e] = result.wall_s
         if result.evaluation is not None:
             h["eval_return"][e] = result.evaluation["return"]
+        snapshot = None  # gathered on every process (a collective when multi-host)
+        if result.episode in SNAPSHOT_EPISODES:
+            snapshot = exp.flow_state(state["carry"])
+        if jax.process_index() != 0:  # multi-host: the first process writes
+            bar.episode(h, e)
+            return
         write_trace(
             run_dir / "traces",
             result.episode,
@@ -578,11 +588,11 @@ def run(
             result.evaluation,
         )
         write_metrics(run_dir / "metrics.csv", h, result.episode)
-        if result.episode in SNAPSHOT_EPISODES:
+        if snapshot is not None:
             from experiments.plots import plot_vorticity
 
             plot_vorticity(
-                exp.flow_state(state["carry"]),
+                snapshot,
                 exp.task.flow,
                 run_dir / f"vorticity_episode_{result.episode:03d}.png",
             )
@@ -605,6 +615,8 @@ def run(
     wall = time.perf_counter() - t_run
     results = summarise(settings, exp, state, ref, wall)
     results["run_dir"] = str(run_dir)
+    if jax.process_index() != 0:
+        return results
     _atomic_text(run_dir / "summary.json", json.dumps(results, indent=2))
     from experiments import flow_control_plots as figs
 
