@@ -70,7 +70,7 @@ def add_common_arguments(p: argparse.ArgumentParser, *, episodes: int = 10):
         "--chunk",
         type=int,
         default=None,
-        help="actions per compiled call (default: about 8 s of work)",
+        help="actions per compiled call (default: about 5 s of work on a 2-core CPU)",
     )
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--lr", type=float, default=1e-4)

@@ -43,7 +43,7 @@ PRESETS = ("paper", "published_code")
 SNAPSHOT_EPISODES = (1, 3, 10, 40)
 #: Seconds of solver work per compiled acting call, so progress shows at least
 #: every 15 s on a 2-core machine.
-CHUNK_BUDGET_S = 8.0
+CHUNK_BUDGET_S = 5.0
 #: Measured cost of one solver step on the paper grid, per flow in a vmapped batch
 #: (BENCHMARKS.md, 2-core CPU): the basis of the automatic chunk length.
 STEP_COST_S = {1: 1.2e-3, 2: 1.9e-3}
