@@ -239,7 +239,10 @@ def bench_train(args) -> dict:
     print(f"  {args.seeds} seeds, {args.episodes} episodes: {many_total:.1f} s "
           f"= {many_total / 60:.2f} min (episodes {[round(x, 1) for x in many]})")
     k = args.compare_episodes
-    ratio = (np.mean(many[1:k]) / args.seeds) / np.mean(one[1:k])
+    ratio = float((np.mean(many[1:k]) / args.seeds) / np.mean(one[1:k]))
+    # Ten episodes: the measured ones, and the rest at the mean of episodes 2 and on.
+    ten = float(sum(many[:10]) + max(0, 10 - len(many)) * np.mean(many[1:]))
+    measured = "measured" if len(many) >= 10 else "extrapolated"
     result = {
         "preset": args.preset,
         "projections": args.projections,
@@ -250,14 +253,17 @@ def bench_train(args) -> dict:
         "one_seed_episode_s": one,
         "many_total_s": many_total,
         "many_episode_s": many,
-        "per_seed_cost_ratio": float(ratio),
+        "per_seed_cost_ratio": ratio,
+        "ten_episodes_s": ten,
+        "ten_episodes_is": measured,
         "targets": {
-            f"{args.seeds} seeds x {args.episodes} episodes <= 15 min": many_total
-            <= 900,
+            f"{args.seeds} seeds x 10 episodes <= 15 min ({measured})": ten <= 900,
             "per-seed cost ratio <= 1.1": ratio <= 1.1,
         },
         "machine": machine(),
     }
+    print(f"  {args.seeds} seeds x 10 episodes ({measured}): {ten:.0f} s "
+          f"= {ten / 60:.1f} min")
     print(f"  per-seed cost of {args.seeds} vmapped seeds / 1 seed (episodes 2-{k}): "
           f"{ratio:.3f}")
     for name, ok in result["targets"].items():
