@@ -30,7 +30,8 @@ def _is_typed_key(x: Any) -> bool:
     return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _atomic_write(path: Path, payload: bytes) -> None:
+def atomic_write(path: Path, payload: bytes) -> None:
+    """Write ``payload`` to ``path`` atomically (temporary file, fsync, rename)."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     with open(tmp, "wb") as f:
         f.write(payload)
@@ -55,10 +56,10 @@ def save(directory: str | os.PathLike, tree: Any, metadata: dict | None = None) 
     directory.mkdir(parents=True, exist_ok=True)
     host = _encode(tree)
     path = directory / FILENAME
-    _atomic_write(path, serialization.to_bytes(host))
+    atomic_write(path, serialization.to_bytes(host))
     if metadata is not None:
         text = json.dumps(metadata, indent=2, sort_keys=True, default=str)
-        _atomic_write(directory / METADATA, text.encode())
+        atomic_write(directory / METADATA, text.encode())
     return path
 
 

@@ -49,7 +49,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from agents import buffer as replay
 from agents import checkpoint
-from agents.td3 import TD3Config, TD3Params, TD3State, make_td3, vmap_axes
+from agents.td3 import (
+    TD3Config,
+    TD3Params,
+    TD3State,
+    make_td3,
+    seed_keys,
+    vmap_axes,
+)
 from jaxflow import solver
 
 MODES = ("random", "explore", "online")
@@ -608,9 +615,8 @@ def train_loop(
         if eval_every is not None and (
             (e + 1) % eval_every == 0 or e + 1 == n_episodes
         ):
-            keys = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(
-                jax.random.fold_in(eval_key, e + 1),
-                jnp.arange(trainer.config.n_seeds, dtype=jnp.uint32),
+            keys = seed_keys(
+                jax.random.fold_in(eval_key, e + 1), trainer.config.n_seeds
             )
             evaluation = evaluate(
                 trainer,

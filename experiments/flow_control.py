@@ -419,9 +419,9 @@ def episode_stats(logs: dict, times: np.ndarray, t_late: float) -> dict:
 
 
 def _atomic_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    from agents.checkpoint import atomic_write
+
+    atomic_write(pathlib.Path(path), text.encode())
 
 
 def write_metrics(path: pathlib.Path, history: dict, done: int) -> None:

@@ -148,20 +148,9 @@ def power_gain(run_dir, settings, cd0, ref=None, path=None):
     """eta per episode (late window) and the static eta curve along eps1 = -eps2."""
     plt = _plt()
     run_dir = pathlib.Path(run_dir)
+    # The late-window means recorded per episode (flow_control.episode_stats).
     episodes, t = _table(run_dir)
-    n_actions = None
-    files = sorted((run_dir / "traces").glob("episode_*.npz"))
-    eta = np.full(t["cd_late_mean"].shape, np.nan)
-    eps2 = np.full(t["cd_late_mean"].shape, np.nan)
-    for f in files:
-        e = int(f.stem.split("_")[1]) - 1
-        with np.load(f) as d:
-            late = d["t"] >= settings.t_start + 5 - 1e-9
-            if not late.any():
-                late = np.arange(d["t"].size) >= 0.75 * d["t"].size
-            n_actions = d["t"].size
-            eta[e] = d["reward"][:, late].mean(axis=1)
-            eps2[e] = d["eps"][:, late, 1].mean(axis=1)
+    eta, eps2 = t["reward_late_mean"], t["eps2_late_mean"]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     ax1.plot(episodes, eta, color="C0", lw=0.6, alpha=0.5)
     ax1.plot(episodes, np.nanmean(eta, axis=1), "o-", color="C0", label="TD3 (mean)")
@@ -181,7 +170,7 @@ def power_gain(run_dir, settings, cd0, ref=None, path=None):
     ax2.set_xlabel("ε2 = −ε1")
     ax2.set_ylabel("η")
     ax2.legend(fontsize=8)
-    ax1.set_title(f"power gain, Cd0 = {cd0:.3f}, {n_actions} actions per episode")
+    ax1.set_title(f"power gain, Cd0 = {cd0:.3f}")
     path = pathlib.Path(path or run_dir / "power_gain.png")
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
