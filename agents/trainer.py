@@ -89,7 +89,8 @@ class TrainConfig:
     per step (online). ``warmup_episodes``: episodes of uniform random actions first.
     ``auto_reset``: the environment resets itself (gymnax); otherwise ``begin`` resets
     it. ``log_keys``: ``info`` entries recorded at every step. ``failure_key``: a
-    boolean ``info`` entry that marks a blown-up simulation (ignored if absent);
+    boolean ``info`` entry that marks a blown-up simulation (else ``info["failed"]``,
+    the tank's; ignored if neither is there);
     ``time_key`` its time, for the error message.
     """
 
@@ -280,8 +281,9 @@ def make_trainer(
         log = {"reward": jnp.asarray(reward, jnp.float32)}
         for k in config.log_keys:
             log[k] = info[k]
-        if config.failure_key in info:
-            log["failed"] = jnp.asarray(info[config.failure_key], bool)
+        failure = config.failure_key if config.failure_key in info else "failed"
+        if failure in info:
+            log["failed"] = jnp.asarray(info[failure], bool)
             if config.time_key in info:
                 log["time"] = info[config.time_key]
         return log
@@ -306,7 +308,16 @@ def make_trainer(
     # -- per-seed pure functions ----------------------------------------------------
     def init_one(key):
         k_agent, k_env, key = jax.random.split(key, 3)
-        obs, env_state = env.reset(k_env, env_params)
+        if config.auto_reset:
+            obs, env_state = env.reset(k_env, env_params)
+        else:
+            # ``begin`` resets before every episode, so ``init`` leaves the
+            # environment alone: zeros of the reset's shapes. (A tank's reset starts
+            # a tow; it must not run when the trainer is built.)
+            shapes = jax.eval_shape(env.reset, k_env, env_params)
+            obs, env_state = jax.tree.map(
+                lambda s: jnp.zeros(s.shape, s.dtype), shapes
+            )
         return Carry(
             agent=td3.init(k_agent),
             buffer=replay.init(td3_config.capacity, obs_dim, act_dim),
@@ -474,7 +485,13 @@ def _concat_chunks(chunks, horizon):
     return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1)[:, :horizon], *chunks)
 
 
-def _check_failure(logs, episode, start, chunk_len):
+def _check_failure(env, logs, episode, start):
+    """Raise the episode's failure, if any step of this chunk failed.
+
+    An environment may say what its failure is with a method
+    ``failure_error(seed=, episode=, step=, t=) -> Exception`` (the tank: a lost
+    link or a watchdog abort); otherwise it is a solver blow-up.
+    """
     if "failed" not in logs:
         return
     failed = host(logs["failed"])
@@ -483,6 +500,9 @@ def _check_failure(logs, episode, start, chunk_len):
     seeds, steps = np.nonzero(failed)
     seed, step = int(seeds[0]), int(steps[0])
     t = float(host(logs["time"])[seed, step]) if "time" in logs else None
+    explain = getattr(env, "failure_error", None)
+    if explain is not None:
+        raise explain(seed=seed, episode=episode, step=start + step + 1, t=t)
     where = f" at t = {t:.4f} D/U" if t is not None else ""
     raise SolverBlowUp(
         f"the flow solution blew up in seed {seed}, episode {episode}, step "
@@ -520,7 +540,7 @@ def run_episode(
     for j in range(cfg.n_chunks):
         start = j * length
         carry, transitions, logs = trainer.act(carry, hp, jnp.int32(start), mode=mode)
-        _check_failure(logs, episode + 1, start, length)
+        _check_failure(trainer.env, logs, episode + 1, start)
         chunks.append((transitions, logs))
         if on_chunk is not None:  # the chunk's real steps, without the padding
             valid = min(length, cfg.horizon - start)
@@ -556,10 +576,13 @@ def update(trainer: Trainer, carry: Carry, hp: TD3Params):
     return trainer.update(carry, hp)
 
 
-def evaluate(trainer: Trainer, agent: TD3State, key, on_chunk=None) -> dict:
+def evaluate(
+    trainer: Trainer, agent: TD3State, key, on_chunk=None, episode: int = 0
+) -> dict:
     """Deterministic policy from fresh episodes, for every seed; ``key`` is one key
     per seed. Returns ``return`` ``(n_seeds,)`` (mean over the evaluation episodes)
-    and the per-step ``logs``."""
+    and the per-step ``logs``. A failed step raises, as in training (``episode``
+    names the training episode it follows)."""
     cfg = trainer.config
     ec = trainer.evaluate_begin(key)
     chunks = []
@@ -572,7 +595,47 @@ def evaluate(trainer: Trainer, agent: TD3State, key, on_chunk=None) -> dict:
         lambda *xs: np.concatenate([host(x) for x in xs], axis=2)[:, :, : cfg.horizon],
         *chunks,
     )
+    for i in range(cfg.eval_episodes):  # a failed evaluation is an error too
+        _check_failure(
+            trainer.env, jax.tree.map(lambda x, i=i: x[:, i], logs), episode, 0
+        )
     return {"return": host(ec.total).mean(axis=1), "logs": logs}
+
+
+def _modes(trainer: Trainer, first: int, stop: int) -> list[str]:
+    """The acting modes that episodes ``first .. stop - 1`` may use."""
+    cfg = trainer.config
+    modes = ["random"] if first < cfg.warmup_episodes else []
+    if stop > cfg.warmup_episodes:
+        modes.append("explore")
+        if cfg.online:
+            modes.append("online")
+    return modes
+
+
+def precompile(
+    trainer: Trainer, carry: Carry, hp: TD3Params, *, first=0, stop=1, evaluation=True
+) -> None:
+    """Compile the acting and evaluation programs before the first real episode.
+
+    For environments with a ``dry_run()`` context (the tank): inside it their steps
+    answer without the rig, so the programs run once on a copy of ``carry`` and are
+    compiled. Without it, the first ``act`` after the tank's reset would compile
+    for seconds while the tow is live, and the tank's watchdog would abort it.
+    """
+    dry_run = getattr(trainer.env, "dry_run", None)
+    if dry_run is None:
+        return
+    with dry_run():
+        c = jax.tree.map(jnp.copy, carry)
+        c = trainer.begin(c)
+        for mode in _modes(trainer, first, stop):
+            c, _, logs = trainer.act(c, hp, jnp.int32(0), mode=mode)
+        if evaluation:
+            keys = seed_keys(jax.random.PRNGKey(0), trainer.config.n_seeds)
+            ec = trainer.evaluate_begin(keys)
+            ec, logs = trainer.evaluate(c.agent, ec, jnp.int32(0))
+        jax.block_until_ready((c, logs))
 
 
 def train_loop(
@@ -601,6 +664,15 @@ def train_loop(
     if eval_every is not None and eval_every < 1:
         raise ValueError(f"eval_every must be None or >= 1, got {eval_every}")
     stop = n_episodes if stop_after is None else min(n_episodes, stop_after)
+    if state["episode"] < stop:
+        precompile(
+            trainer,
+            state["carry"],
+            hp,
+            first=state["episode"],
+            stop=stop,
+            evaluation=eval_every is not None,
+        )
     while state["episode"] < stop:
         e = state["episode"]
         t0 = time.perf_counter()
@@ -623,6 +695,7 @@ def train_loop(
                 carry.agent,
                 keys,
                 on_chunk=None if on_chunk is None else partial(on_chunk, "eval"),
+                episode=e + 1,
             )
         result = EpisodeResult(e + 1, logs, loss, evaluation, time.perf_counter() - t0)
         state = {"carry": carry, "episode": e + 1, "history": state["history"]}

@@ -56,6 +56,8 @@ class KalmanFilterObservation:
         kf, out = filters.update(state.kf, obs, params.kf)
         if hasattr(self.env, "reward_from_obs"):
             filtered = self.env.reward_from_obs(out, info["eps"], params.env)
-            reward = jnp.where(info["blew_up"], 0.0, filtered)
+            # a failed step (solver blow-up, or a tank fault) earns nothing
+            failed = info["blew_up"] if "blew_up" in info else info["failed"]
+            reward = jnp.where(failed, 0.0, filtered)
         info = dict(info, raw_obs=obs)
         return out, FilteredState(env_state, kf), reward, terminated, truncated, info
