@@ -33,6 +33,21 @@ BAD_ARGUMENT = 1  # a malformed, out-of-range or non-finite argument
 WRONG_STATE = 2  # a call in the wrong state (names the state)
 ABORTED = 3  # the tow was aborted (watchdog, emergency stop)
 INTERNAL = 4  # the server failed; the message says how
+#: Protocol T: the fields of ``tank.info``'s struct (TANK_PROTOCOL.md); all but
+#: ``protocol`` (the string "T1") are doubles.
+TANK_INFO_FIELDS = (
+    "protocol",
+    "control_hz",
+    "daq_hz",
+    "eps_max",
+    "rho",
+    "U",
+    "D",
+    "L",
+    "d",
+    "still_s",
+    "tow_s",
+)
 #: Largest request body accepted, bytes (a voltage list of 6 x 1000 doubles is ~0.3 MB).
 MAX_REQUEST_BYTES = 4 * 1024 * 1024
 

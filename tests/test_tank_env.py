@@ -5,13 +5,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fake_tank import serve
 
 from agents import checkpoint
 from agents.td3 import TD3Config, TD3Params
 from agents.trainer import TrainConfig, make_trainer, train_loop
 from jaxflow.envs.tank import TankAborted, TankLinkLost, make_tank_env
 from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
-from tests.fake_tank import serve
 
 TD3 = dict(obs_dim=2, hidden=(8, 8), batch_size=8, capacity=500)
 

@@ -63,19 +63,6 @@ from jaxflow.envs.cylinders import (
 
 #: Status codes a callback returns (0: fine).
 OK, ABORTED, LINK_LOST, REFUSED, SHORT_TOW = 0, 1, 2, 3, 4
-INFO_FIELDS = (
-    "protocol",
-    "control_hz",
-    "daq_hz",
-    "eps_max",
-    "rho",
-    "U",
-    "D",
-    "L",
-    "d",
-    "still_s",
-    "tow_s",
-)
 
 
 class TankError(RuntimeError):
@@ -144,7 +131,7 @@ class TankClient:
 
     def info(self) -> dict:
         info = self.call("tank.info")
-        missing = [k for k in INFO_FIELDS if k not in info]
+        missing = [k for k in rpc.TANK_INFO_FIELDS if k not in info]
         if missing:
             raise ValueError(f"tank.info at {self.url} lacks {missing}")
         if info["protocol"] != "T1":

@@ -1,0 +1,573 @@
+"""A fast surrogate of the paper's towing tank, matched to its published tank results.
+
+Fan, Yang, Triantafyllou & Karniadakis (2020), "Reinforcement learning for active flow
+control in experiments", §2 and Appendix: a cylinder of D = 5.08 cm with two control
+cylinders (d = D/8) towed at U = 0.2 m/s (Re_D 10,160) through water for 40 s, the
+first 4 s with the control cylinders still; an ATI Gamma six-axis sensor sampled at
+1000 Hz by the DAQ board, control at 10 Hz, a two-minute pause between tows.
+
+This module is pure numpy. It is **a surrogate, not a fit to data**: the functions below
+were chosen so that a handful of numbers the paper reports come out exactly, and shaped
+plausibly in between. What it reproduces (its calibration targets):
+
+* the static map of Fig. 3 (:func:`static_coefficients`). With ``x1 = eps1/eps_max``,
+  ``x2 = eps2/eps_max`` in [-1, 1]^2, ``u = (x2 - x1)/2`` (the anti-diagonal component,
+  +1 at the drag optimum ``x2 = -x1 = 1``) and ``v = (x1 + x2)/2``::
+
+      Cd = 1.171 - 0.451 u^2 + 0.10 v^2     (u >= 0)
+      Cd = 1.171 + 0.529 u^2 + 0.10 v^2     (u <  0)
+      Cl = 0.8 v
+
+  giving Cd0 = 1.171 at rest (the star of Fig. 3a), the minimum Cd* = 0.72 at
+  eps2 = -eps1 = eps_max (with Cl = 0), the maximum 1.70 at eps1 = -eps2 = eps_max (the
+  "1.7 to 0.72" of §3.1), and Cl = 0 along the anti-diagonal (the dashed contour of
+  Fig. 3b);
+* the power optimum of static control (Fig. 4a, "eps2/eps_max ~ 0.8"): with the
+  paper's eta = (Cd0 - Cd) - C_f (pi d/D)(|eps1|^3 + |eps2|^3), C_f = 0.0097 and
+  eps_max = 3.66, the anti-diagonal ``x2 = -x1 = s`` gives
+  ``eta(s) = 0.451 s^2 - 0.3735 s^3``, largest at s = 0.805
+  (:func:`static_eta`, :func:`best_static_eta`);
+* the dynamics of one tow (:class:`TankSurrogate`): a first-order lag (1 s) of the
+  forces toward the static map, vortex shedding at St = 0.2 suppressed by control
+  (the paper's explanation of the drag reduction), and sensor noise whose 10 Hz
+  averages have the variance R = 11 that the paper's Kalman filter assumes (published
+  code), which makes the unfiltered signal as hard as the paper's case II;
+* the sensor's raw voltages (:func:`coefficients_to_volts`,
+  :func:`volts_to_coefficients`): the published server's conversion, a 6x6 calibration
+  matrix to pounds-force, then newtons, then coefficients with 0.5 rho U^2 D L.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import pathlib
+from collections.abc import Sequence
+from numbers import Real
+
+import numpy as np
+
+from jaxflow.rpc import TANK_INFO_FIELDS
+
+#: Newtons per pound-force (the ATI calibration gives lbf and lbf-inch).
+NEWTONS_PER_LBF = 4.44822
+#: Channels of the six-axis force/torque sensor.
+CHANNELS = 6
+#: Static map (module docstring): drag at rest, its fall toward the drag optimum, its
+#: rise toward the opposite corner, the cost of co-rotation, and the lift slope.
+CD0 = 1.171
+CD_FALL = 0.451  # 1.171 - 0.72
+CD_RISE = 0.529  # 1.70 - 1.171
+CD_COROTATION = 0.10
+CL_SLOPE = 0.8
+#: C_f = 0.027 / Re_d^(1/7) at the tank's Re_d ~ 1270 (Fan et al. 2020, §3.2).
+TANK_C_F = 0.0097
+#: The R of the published code's Kalman filter: variance of the 10 Hz measurements.
+PAPER_NOISE_VAR = 11.0
+
+
+def _is_real(x) -> bool:
+    # bool is an int to Python but never a measurement or a command here.
+    return isinstance(x, Real) and not isinstance(x, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class TankFacts:
+    """Static facts of the rig (Fan et al. 2020, §2 and Appendix); ``info()`` is what
+    protocol T's ``tank.info`` returns (``shared/TANK_PROTOCOL.md``).
+
+    Units are SI: Hz, m/s, m, kg/m^3, s. ``tow_s`` is the whole tow, the still part
+    included; ``reset_s`` is the pause while the carriage returns (not one of
+    ``tank.info``'s required fields; sent as an extra one).
+    """
+
+    protocol: str = "T1"
+    control_hz: float = 10.0
+    daq_hz: float = 1000.0
+    eps_max: float = 3.66
+    rho: float = 1000.0
+    U: float = 0.2
+    D: float = 0.0508
+    L: float = 9 * 0.0508
+    d: float = 0.0508 / 8
+    still_s: float = 4.0
+    tow_s: float = 40.0
+    reset_s: float = 120.0
+
+    def __post_init__(self):
+        if self.protocol != "T1":
+            raise ValueError(f"TankFacts.protocol must be 'T1', got {self.protocol!r}")
+        for name in (
+            "control_hz",
+            "daq_hz",
+            "eps_max",
+            "rho",
+            "U",
+            "D",
+            "L",
+            "d",
+            "tow_s",
+        ):
+            value = getattr(self, name)
+            if not (_is_real(value) and math.isfinite(value) and value > 0):
+                raise ValueError(
+                    f"TankFacts.{name} must be a finite number > 0, got {value!r}"
+                )
+        # Zero is a meaningful still part or return pause (tests, dry runs).
+        for name in ("still_s", "reset_s"):
+            value = getattr(self, name)
+            if not (_is_real(value) and math.isfinite(value) and value >= 0):
+                raise ValueError(
+                    f"TankFacts.{name} must be a finite number >= 0, got {value!r}"
+                )
+        if not self.still_s < self.tow_s:
+            raise ValueError(
+                f"TankFacts.still_s ({self.still_s!r}) must be below tow_s "
+                f"({self.tow_s!r}): the tow needs a live part"
+            )
+        ratio = self.daq_hz / self.control_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"TankFacts.daq_hz ({self.daq_hz!r}) must be a whole multiple of "
+                f"control_hz ({self.control_hz!r}): each control interval averages a "
+                "whole number of DAQ samples"
+            )
+        if not self.d < self.D:
+            raise ValueError(
+                f"TankFacts.d ({self.d!r}) must be smaller than D ({self.D!r})"
+            )
+
+    # -- derived counts -------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        """Control interval, s."""
+        return 1.0 / self.control_hz
+
+    @property
+    def n_daq(self) -> int:
+        """DAQ samples per control interval (100 in the paper)."""
+        return round(self.daq_hz / self.control_hz)
+
+    @property
+    def n_still(self) -> int:
+        """Control intervals of the still part: the first live one starts at
+        t >= still_s (40 in the paper)."""
+        return math.ceil(self.still_s * self.control_hz - 1e-9)
+
+    @property
+    def n_intervals(self) -> int:
+        """Control intervals of the whole tow: done once t >= tow_s (400)."""
+        return math.ceil(self.tow_s * self.control_hz - 1e-9)
+
+    @property
+    def n_live(self) -> int:
+        """Live control intervals per tow (360 in the paper: "about 360 actions")."""
+        return self.n_intervals - self.n_still
+
+    @property
+    def force_scale(self) -> float:
+        """0.5 rho U^2 D L, N: the force of coefficient 1 (Fan et al. 2020, eq. 1)."""
+        return 0.5 * self.rho * self.U**2 * self.D * self.L
+
+    @property
+    def shedding_hz(self) -> float:
+        """Vortex-shedding frequency St U / D with St = 0.2 (0.787 Hz)."""
+        return 0.2 * self.U / self.D
+
+    def info(self) -> dict:
+        """``tank.info``'s struct: plain Python str and float only (XML-RPC marshals
+        neither numpy types nor ints above 2^31)."""
+        names = (*TANK_INFO_FIELDS[1:], "reset_s")  # reset_s: an extra field
+        out = {"protocol": str(self.protocol)}
+        out.update({name: float(getattr(self, name)) for name in names})
+        return out
+
+    def replace(self, **changes) -> TankFacts:
+        return dataclasses.replace(self, **changes)
+
+
+# -- the static map --------------------------------------------------------------------
+
+
+def _check_unit_box(name: str, x) -> np.ndarray:
+    arr = np.asarray(x, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite (eps / eps_max in [-1, 1])")
+    if np.any(np.abs(arr) > 1.0):
+        raise ValueError(f"{name} must lie in [-1, 1] (eps / eps_max), got {x!r}")
+    return arr
+
+
+def static_coefficients(x1, x2) -> tuple[np.ndarray, np.ndarray]:
+    """Mean ``(Cd, Cl)`` of the tank under constant rotation (Fan et al. 2020, Fig. 3).
+
+    ``x1 = eps1/eps_max``, ``x2 = eps2/eps_max`` in [-1, 1], any broadcastable shapes.
+    The surrogate map of the module docstring: ``u = (x2 - x1)/2``, ``v = (x1 + x2)/2``,
+    ``Cd = 1.171 - 0.451 u^2`` (u >= 0) or ``1.171 + 0.529 u^2`` (u < 0), plus
+    ``0.10 v^2``; ``Cl = 0.8 v``. Calibrated to Cd0 = 1.171, Cd* = 0.72 at (-1, 1) and
+    1.70 at (1, -1); not a fit to the measured map.
+    """
+    x1 = _check_unit_box("x1", x1)
+    x2 = _check_unit_box("x2", x2)
+    u = 0.5 * (x2 - x1)
+    v = 0.5 * (x1 + x2)
+    # Counter-rotation with each outer surface moving downstream (u > 0) reattaches
+    # the boundary layer and cuts the drag; the opposite sense widens the wake.
+    slope = np.where(u >= 0, -CD_FALL, CD_RISE)
+    cd = CD0 + slope * u**2 + CD_COROTATION * v**2
+    cl = CL_SLOPE * v
+    return cd, cl
+
+
+def static_eta(
+    s, c_f: float = TANK_C_F, *, eps_max: float = 3.66, d_ratio: float = 0.125
+) -> np.ndarray:
+    """Power-gain efficiency of static control on the anti-diagonal ``eps2 = -eps1 =
+    s eps_max`` (Fan et al. 2020, §3.2): ``eta = (Cd0 - Cd) - C_f (pi d/D)(|eps1|^3 +
+    |eps2|^3)``.
+
+    With the defaults (the tank's C_f = 0.0097, eps_max = 3.66, d/D = 1/8) this is
+    ``0.451 s^2 - 0.3735 s^3`` for s >= 0.
+    """
+    s = _check_unit_box("s", s)
+    cd, _ = static_coefficients(-s, s)
+    eps = np.abs(s) * eps_max
+    return (CD0 - cd) - c_f * math.pi * d_ratio * 2.0 * eps**3
+
+
+def best_static_eta(
+    c_f: float = TANK_C_F, *, eps_max: float = 3.66, d_ratio: float = 0.125
+) -> tuple[float, float]:
+    """``(s*, eta*)``: the best static control on the anti-diagonal, in closed form.
+
+    For s >= 0, ``eta = a s^2 - b s^3`` with ``a = 0.451`` and ``b = 2 C_f pi (d/D)
+    eps_max^3``, so ``s* = min(1, 2a / 3b)`` (0.805 for the tank, Fig. 4a's ~0.8); s < 0
+    only raises the drag.
+    """
+    a = CD_FALL
+    b = 2.0 * c_f * math.pi * d_ratio * eps_max**3
+    s = 1.0 if b <= 0 else min(1.0, 2.0 * a / (3.0 * b))
+    return float(s), float(static_eta(s, c_f, eps_max=eps_max, d_ratio=d_ratio))
+
+
+# -- the dynamics of one tow -----------------------------------------------------------
+
+
+class TankSurrogate:
+    """One tow of the surrogate tank, advanced a control interval at a time.
+
+    Physics (module docstring; Fan et al. 2020, §2-3):
+
+    * the mean forces follow the static map of the commanded rotation through a
+      first-order lag of time constant ``lag_s`` (the wake takes about a second of tank
+      time, ~4 D/U, to re-form after a change of rotation);
+    * vortex shedding at ``f = St U / D`` (St = 0.2, 0.787 Hz): Cl oscillates at f with
+      amplitude ``shedding_cl``, Cd at 2f with ``shedding_cd``, both scaled by
+      ``max(0.2, 1 - 0.8 max(u, 0))`` of the lagged control, because the counter-
+      rotating pair suppresses the shedding (the paper's reading of its Fig. 5 and of
+      Schulmeister et al. 2017); a random phase per tow;
+    * sensor noise drawn per DAQ sample (``daq_hz``), independent in Cd and Cl, with
+      per-sample std ``noise_std * sqrt(n_daq)`` so that the average over a control
+      interval has std ``noise_std``. The default sqrt(11) is the R = 11 that the
+      published code's Kalman filter assumes: unfiltered, the agent faces the paper's
+      case II.
+
+    Deterministic given ``seed`` (and the sequence of calls).
+    """
+
+    def __init__(
+        self,
+        facts: TankFacts | None = None,
+        seed: int = 0,
+        *,
+        noise_std: float = math.sqrt(PAPER_NOISE_VAR),
+        lag_s: float = 1.0,
+        strouhal: float = 0.2,
+        shedding_cl: float = 0.3,
+        shedding_cd: float = 0.05,
+    ):
+        self.facts = TankFacts() if facts is None else facts
+        if not isinstance(self.facts, TankFacts):
+            raise ValueError(
+                f"facts must be a TankFacts, got {type(self.facts).__name__}"
+            )
+        checks = {
+            "noise_std": (noise_std, 0.0),
+            "shedding_cl": (shedding_cl, 0.0),
+            "shedding_cd": (shedding_cd, 0.0),
+        }
+        for name, (value, low) in checks.items():
+            if not (_is_real(value) and math.isfinite(value) and value >= low):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        for name, value in (("lag_s", lag_s), ("strouhal", strouhal)):
+            if not (_is_real(value) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+            raise ValueError(f"seed must be an integer, got {seed!r}")
+        self.noise_std = float(noise_std)
+        self.lag_s = float(lag_s)
+        self.shedding_hz = float(strouhal) * self.facts.U / self.facts.D
+        self.shedding_cl = float(shedding_cl)
+        self.shedding_cd = float(shedding_cd)
+        self._rng = np.random.default_rng(int(seed))
+        # Sample times within an interval, relative to its start: the DAQ reads at the
+        # end of each 1 ms slot, so the interval's last sample is at its end.
+        n = self.facts.n_daq
+        self._tau = (np.arange(n) + 1.0) / self.facts.daq_hz
+        self.reset()
+
+    @property
+    def sample_std(self) -> float:
+        """Per-DAQ-sample noise std: ``noise_std sqrt(n_daq)`` (mean of n iid)."""
+        return self.noise_std * math.sqrt(self.facts.n_daq)
+
+    def reset(self) -> None:
+        """A new tow: the flow of the cylinders at rest, a fresh shedding phase."""
+        cd, cl = static_coefficients(0.0, 0.0)
+        # Lagged state: mean Cd, Cl and the anti-diagonal control u that sets how much
+        # the shedding is suppressed; all three relax with the same time constant.
+        self._state = np.array([float(cd), float(cl), 0.0])
+        self._phase = float(self._rng.uniform(0.0, 2.0 * math.pi))
+        self.t = 0.0
+        self.intervals = 0
+
+    @property
+    def samples_recorded(self) -> int:
+        """DAQ samples recorded since the tow began."""
+        return self.intervals * self.facts.n_daq
+
+    def advance(self, x1: float, x2: float) -> dict:
+        """Advance one control interval with rotation ``(x1, x2) = eps / eps_max``.
+
+        Returns ``cd``, ``cl`` (the interval's averages, noise included; Python floats),
+        ``samples`` ((n_daq, 2) array of per-sample (cd, cl) with noise), ``cd_clean``,
+        ``cl_clean`` and ``clean`` (the same without noise), and ``t`` (tank seconds
+        since the tow began, at the interval's end).
+        """
+        for name, x in (("x1", x1), ("x2", x2)):
+            if not (_is_real(x) and math.isfinite(x) and -1.0 <= x <= 1.0):
+                raise ValueError(
+                    f"{name} must be a finite number in [-1, 1] (eps / eps_max), "
+                    f"got {x!r}"
+                )
+        cd_t, cl_t = static_coefficients(x1, x2)
+        target = np.array([float(cd_t), float(cl_t), 0.5 * (x2 - x1)])
+        # Exact solution of dy/dt = (target - y) / lag over the interval, at each
+        # sample: the command is constant within an interval (motors at 10 Hz).
+        decay = np.exp(-self._tau / self.lag_s)[:, None]
+        lagged = target + (self._state - target) * decay  # (n, 3)
+        self._state = lagged[-1].copy()
+
+        times = self.t + self._tau
+        theta = 2.0 * math.pi * self.shedding_hz * times + self._phase
+        suppression = np.maximum(0.2, 1.0 - 0.8 * np.maximum(lagged[:, 2], 0.0))
+        clean = np.empty((len(times), 2))
+        # Lift alternates with each shed vortex (f); drag peaks at each one (2f).
+        clean[:, 0] = lagged[:, 0] + self.shedding_cd * suppression * np.cos(2 * theta)
+        clean[:, 1] = lagged[:, 1] + self.shedding_cl * suppression * np.sin(theta)
+        noise = self._rng.standard_normal(clean.shape) * self.sample_std
+        samples = clean + noise
+
+        self.t = self.t + self.facts.dt
+        self.intervals += 1
+        mean = samples.mean(axis=0)
+        mean_clean = clean.mean(axis=0)
+        return {
+            "t": float(self.t),
+            "cd": float(mean[0]),
+            "cl": float(mean[1]),
+            "samples": samples,
+            "cd_clean": float(mean_clean[0]),
+            "cl_clean": float(mean_clean[1]),
+            "clean": clean,
+        }
+
+
+# -- the sensor's voltages -------------------------------------------------------------
+
+
+def _check_calibration(calibration, where: str = "calibration") -> np.ndarray:
+    try:
+        cal = np.asarray(calibration, dtype=float)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{where} must be a 6x6 matrix of numbers: {err}") from None
+    if cal.shape != (CHANNELS, CHANNELS):
+        raise ValueError(f"{where} must be a 6x6 matrix, got shape {cal.shape}")
+    if not np.all(np.isfinite(cal)):
+        raise ValueError(f"{where} has non-finite entries")
+    return cal
+
+
+def _check_facts(facts) -> TankFacts:
+    if not isinstance(facts, TankFacts):
+        raise ValueError(f"facts must be a TankFacts, got {type(facts).__name__}")
+    return facts
+
+
+def _channel_means(volts, what: str) -> np.ndarray:
+    """Per-channel means (6,) of a flat, channel-major list of 6 n raw volts."""
+    if isinstance(volts, np.ndarray):
+        if volts.ndim != 1 or volts.dtype.kind not in "iuf":
+            raise ValueError(
+                f"{what} must be a flat list of numbers, got an array of shape "
+                f"{volts.shape} and dtype {volts.dtype}"
+            )
+        values = volts.astype(float)
+    else:
+        if isinstance(volts, str | bytes | bytearray) or not isinstance(
+            volts, Sequence
+        ):
+            raise ValueError(
+                f"{what} must be a flat list of numbers, got {type(volts).__name__}"
+            )
+        for i, x in enumerate(volts):
+            if not _is_real(x):
+                raise ValueError(
+                    f"{what}[{i}] must be a number, got {type(x).__name__} {x!r:.40}"
+                )
+        try:
+            values = np.array([float(x) for x in volts], dtype=float)
+        except OverflowError:  # an XML-RPC <int> may be arbitrarily long
+            raise ValueError(f"{what} has a number too large for a float") from None
+    n = len(values)
+    if n == 0 or n % CHANNELS:
+        raise ValueError(
+            f"{what} must hold 6 channels of n samples (a positive multiple of 6 "
+            f"values, channel-major), got {n} values"
+        )
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        raise ValueError(
+            f"{what} has {bad.size} non-finite value(s), the first at index {bad[0]}"
+        )
+    with np.errstate(over="ignore", invalid="ignore"):  # checked by the caller
+        return values.reshape(CHANNELS, n // CHANNELS).mean(axis=1)
+
+
+def volts_to_coefficients(
+    volts: Sequence[float],
+    calibration: np.ndarray,
+    facts: TankFacts,
+    tare: np.ndarray | None = None,
+) -> np.ndarray:
+    """``(Cl, Cd)`` from one control interval of raw sensor volts, as the published
+    server computes them (``shared/TANK_PROTOCOL.md``, protocol A; Fan et al. 2020,
+    eq. 1).
+
+    ``volts`` is flat and channel-major (six channels of n samples): each channel is
+    averaged, the 6x6 ``calibration`` maps the six means to loads in lbf and lbf-inch,
+    whose rows 0 and 1 are (lift, drag); times 4.44822 N/lbf, divided by
+    0.5 rho U^2 D L. ``tare`` is subtracted: either the carriage-at-rest coefficients
+    ``(Cl, Cd)`` (shape (2,), e.g. this function applied to the tare volts), or the
+    tare's raw volts themselves (a flat channel-major list of 6 m values, m >= 1;
+    averaged per channel and subtracted before calibration, the same by linearity).
+
+    Returns a (2,) float array ``(cl, cd)``; raises ValueError naming what is wrong.
+    """
+    facts = _check_facts(facts)
+    cal = _check_calibration(calibration)
+    means = _channel_means(volts, "volts")
+    offset = np.zeros(2)
+    if isinstance(tare, np.ndarray) and tare.shape == (2,):
+        if tare.dtype.kind not in "iuf" or not np.all(np.isfinite(tare)):
+            raise ValueError("tare (Cl, Cd) must be two finite numbers")
+        offset = tare.astype(float)
+    elif tare is not None:
+        # Anything else must be the tare's raw volts; a plain list of two is refused
+        # (not guessed at) by the multiple-of-6 check, whose message says so.
+        tare_means = _channel_means(tare, "tare (raw volts, or a (2,) array)")
+        with np.errstate(over="ignore", invalid="ignore"):
+            means = means - tare_means
+    with np.errstate(over="ignore", invalid="ignore"):
+        loads = cal @ means  # lbf and lbf-inch; rows 0, 1: lift, drag
+        coeffs = loads[:2] * NEWTONS_PER_LBF / facts.force_scale - offset
+    if not np.all(np.isfinite(coeffs)):
+        # Finite but absurd volts can overflow; refuse rather than hand on inf.
+        raise ValueError("volts are too large: the coefficients overflow")
+    return coeffs
+
+
+def coefficients_to_volts(
+    cd_cl_samples,
+    calibration: np.ndarray,
+    facts: TankFacts,
+    offset=None,
+) -> list[float]:
+    """The raw volts a sensor with ``calibration`` would read for per-sample
+    ``(Cd, Cl)`` (shape (n, 2)): the inverse of :func:`volts_to_coefficients`.
+
+    Loads are (lift, drag, 0, 0, 0, 0) in lbf (the other axes unloaded), volts =
+    calibration^-1 loads + ``offset`` (the sensor's zero, six volts; default 0).
+    Returns a flat, channel-major list of 6 n Python floats, as the lab client sends.
+    """
+    facts = _check_facts(facts)
+    cal = _check_calibration(calibration)
+    s = np.asarray(cd_cl_samples, dtype=float)
+    if s.ndim != 2 or s.shape[1] != 2 or s.shape[0] < 1:
+        raise ValueError(f"cd_cl_samples must have shape (n, 2), got {s.shape}")
+    if not np.all(np.isfinite(s)):
+        raise ValueError("cd_cl_samples must be finite")
+    off = np.zeros(CHANNELS) if offset is None else np.asarray(offset, dtype=float)
+    if off.shape != (CHANNELS,) or not np.all(np.isfinite(off)):
+        raise ValueError(f"offset must be 6 finite volts, got shape {off.shape}")
+    loads = np.zeros((CHANNELS, s.shape[0]))
+    lbf = facts.force_scale / NEWTONS_PER_LBF
+    loads[0] = s[:, 1] * lbf  # lift
+    loads[1] = s[:, 0] * lbf  # drag
+    volts = np.linalg.solve(cal, loads) + off[:, None]  # (6, n): channel-major rows
+    return volts.reshape(-1).tolist()
+
+
+def load_calibration(path) -> np.ndarray:
+    """The sensor's 6x6 calibration matrix (volts -> lbf, lbf-inch) from a text file.
+
+    ``#`` starts a comment; numbers are separated by commas or whitespace. Raises
+    ValueError naming the file if it cannot be read, is not 6x6, has non-finite
+    entries or is singular (condition number above 1e10).
+    """
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"cannot read calibration file {str(path)!r}: {err}") from None
+    # Comma- or whitespace-separated: make it whitespace, but keep comments intact
+    # (a comma inside a comment must not matter).
+    lines = [line.partition("#")[0].replace(",", " ") for line in text.splitlines()]
+    if not any(line.strip() for line in lines):
+        raise ValueError(
+            f"calibration file {str(path)!r} holds no numbers; expected a 6x6 matrix"
+        )
+    try:
+        cal = np.loadtxt(io.StringIO("\n".join(lines)), dtype=float, ndmin=2)
+    except ValueError as err:
+        raise ValueError(
+            f"calibration file {str(path)!r} is not a table of numbers: {err}"
+        ) from None
+    if cal.shape != (CHANNELS, CHANNELS):
+        raise ValueError(
+            f"calibration file {str(path)!r} must hold a 6x6 matrix, got shape "
+            f"{cal.shape}"
+        )
+    if not np.all(np.isfinite(cal)):
+        raise ValueError(f"calibration file {str(path)!r} has non-finite entries")
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(cal)
+    if not (np.isfinite(cond) and cond < 1e10):
+        raise ValueError(
+            f"calibration file {str(path)!r} holds a singular (or nearly singular) "
+            f"matrix: condition number {cond:.3g}"
+        )
+    return cal
+
+
+def example_calibration() -> np.ndarray:
+    """A fixed, well-conditioned 6x6 calibration of our own (not ATI's): gains in lbf
+    per volt (forces) and lbf-inch per volt (torques) on the diagonal, a few per cent
+    of cross-talk off it, as in a real six-axis sensor's matrix."""
+    gains = np.array([2.5, 2.5, 7.5, 12.0, 12.0, 12.0])
+    k = np.arange(CHANNELS)
+    # A deterministic, asymmetric cross-talk pattern in [-0.03, 0.03].
+    cross = 0.03 * np.sin(1.0 + 2.0 * k[:, None] + 3.0 * k[None, :])
+    np.fill_diagonal(cross, 0.0)
+    return gains[:, None] * (np.eye(CHANNELS) + cross)

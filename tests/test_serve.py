@@ -1,0 +1,568 @@
+"""The protocol A agent server (agents.serve): payloads, transitions, the background
+training, checkpoints, and a real server in a subprocess driven as the lab would."""
+
+import http.client
+import math
+import os
+import selectors
+import shutil
+import subprocess
+import sys
+import time
+import xmlrpc.client
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents import serve
+from agents.serve import AgentServer, ServeConfig, parse_state_string
+from jaxflow import filters, rpc
+from jaxflow.envs import tank_surrogate as ts
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {"hidden": (16, 16), "batch": 8, "capacity": 5000}
+TINY_ARGS = ["--hidden", "16", "16", "--batch", "8", "--capacity", "5000"]
+FUZZ = settings(max_examples=150, deadline=None)
+FACTS = ts.TankFacts()
+CAL = ts.example_calibration()
+
+
+def fault_code(call, *args):
+    """The XML-RPC fault code ``call(*args)`` raises (fails on anything else)."""
+    with pytest.raises(xmlrpc.client.Fault) as info:
+        call(*args)
+    return info.value.faultCode
+
+
+def faults(call, *args, code, match=None):
+    with pytest.raises(xmlrpc.client.Fault) as info:
+        call(*args)
+    assert info.value.faultCode == code, info.value.faultString
+    if match is not None:
+        assert match in info.value.faultString, info.value.faultString
+    return info.value.faultString
+
+
+def volts_for(cd, cl, n=10, offset=None):
+    """Channel-major raw volts of n samples reading (Cd, Cl)."""
+    return ts.coefficients_to_volts(np.tile([cd, cl], (n, 1)), CAL, FACTS, offset)
+
+
+@pytest.fixture(scope="module")
+def agent(tmp_path_factory):
+    """One in-process server with the voltage path (filter off: known rewards)."""
+    run = tmp_path_factory.mktemp("agent")
+    return AgentServer(ServeConfig(run_dir=str(run), filter="none", **TINY),
+                       calibration=CAL, facts=FACTS)
+
+
+def make_agent(tmp_path, **options):
+    return AgentServer(ServeConfig(run_dir=str(tmp_path), **{**TINY, **options}))
+
+
+# -- the string state ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [("1.2E-4_1.171", (1.2e-4, 1.171)), ("-0.0_0.72", (-0.0, 0.72)),
+     ("0_1", (0.0, 1.0)), (".5_3.", (0.5, 3.0)), ("1e3_-2.5e-01", (1e3, -0.25)),
+     ("+0.1_1.0E0", (0.1, 1.0))],
+)
+def test_state_strings_as_java_prints_them(text, expected):
+    assert parse_state_string(text) == expected
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["", "1.0", "1_2_3", "NaN_1.0", "1.0_Infinity", "inf_1", " 1.0_2.0", "1.0_2.0\n",
+     "1,0_2", "0x1p3_1", "1e_2", "1..0_2", "_", "1.0_", "١_2", "1e999_1", "2e4_1"],
+)
+def test_malformed_state_strings_fault(text):
+    msg = faults(parse_state_string, text, code=rpc.BAD_ARGUMENT)
+    assert "state" in msg
+
+
+@FUZZ
+@given(st.text(alphabet=st.sampled_from(list("0123456789.eE+-_ nNaIif,x")), max_size=20)
+       | st.text(max_size=20))
+def test_state_parser_fuzz(text):
+    """Any text parses to two finite numbers that its fields spell, or faults."""
+    try:
+        cl, cd = parse_state_string(text)
+    except xmlrpc.client.Fault as err:
+        assert err.faultCode == rpc.BAD_ARGUMENT
+        return
+    parts = text.split("_")
+    assert len(parts) == 2
+    assert (cl, cd) == (float(parts[0]), float(parts[1]))
+    assert math.isfinite(cl) and math.isfinite(cd)
+
+
+finite = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
+
+
+@FUZZ
+@given(finite, finite, st.sampled_from(["{!r}", "{:E}", "{:.3e}", "{:f}"]))
+def test_state_parser_round_trip(cl, cd, fmt):
+    text = fmt.format(cl) + "_" + fmt.format(cd)
+    assert parse_state_string(text) == (float(fmt.format(cl)), float(fmt.format(cd)))
+
+
+not_a_state = st.one_of(
+    st.integers(), st.floats(), st.booleans(), st.binary(),
+    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+)
+
+
+@FUZZ
+@given(payload=not_a_state)
+def test_other_payload_types_fault(agent, payload):
+    agent.start_episode(-1)
+    for call in (agent.request_stochastic_action, agent.request_deterministic_action):
+        assert fault_code(call, payload) == rpc.BAD_ARGUMENT
+
+
+# -- the voltage path ------------------------------------------------------------------
+
+element = st.one_of(
+    st.floats(-10, 10), st.floats(), st.integers(-10**30, 10**30), st.booleans(),
+    st.text(max_size=3), st.just([1.0]), st.none(),
+)
+
+
+@FUZZ
+@given(payload=st.lists(element, max_size=30))
+def test_voltage_fuzz(agent, payload):
+    """Malformed voltage lists fault with BAD_ARGUMENT; good ones give an action."""
+    agent.start_episode(volts_for(1.0, 0.0))
+    try:
+        action = agent.request_stochastic_action(payload)
+    except xmlrpc.client.Fault as err:
+        assert err.faultCode == rpc.BAD_ARGUMENT, err.faultString
+        return
+    assert len(payload) % 6 == 0 and payload
+    assert all(type(v) in (float, int) for v in payload)
+    assert all(math.isfinite(v) for v in payload)
+    assert isinstance(action, list) and len(action) == 2
+    assert all(type(a) is float and -1 <= a <= 1 for a in action)
+
+
+@pytest.mark.parametrize(
+    "payload, words",
+    [([], "multiple of 6"), ([0.0] * 7, "7 values"), ([0.0] * 5 + ["1"], "voltage 5"),
+     ([0.0] * 5 + [True], "bool"), ([0.0] * 5 + [math.nan], "not finite"),
+     ([0.0] * 5 + [math.inf], "not finite"), ([0.0] * 5 + [10**400], "out of range"),
+     ([1e300] * 6, "not a finite coefficient")],
+)
+def test_bad_voltage_lists_name_the_problem(agent, payload, words):
+    agent.start_episode(volts_for(1.0, 0.0))
+    faults(agent.request_deterministic_action, payload, code=rpc.BAD_ARGUMENT,
+           match=words)
+
+
+def test_tare_is_subtracted(agent):
+    tare = volts_for(1.171, 0.3, offset=[0.1, -0.2, 0.05, 0, 0.3, 0])
+    agent.start_episode(tare)
+    live = volts_for(1.171 - 0.4, 0.3 + 0.25, n=100,
+                     offset=[0.1, -0.2, 0.05, 0, 0.3, 0])
+    action = agent.request_stochastic_action(live)
+    assert len(action) == 2
+    # Recorded unfiltered (Cd, Cl): the live reading minus the tare.
+    np.testing.assert_allclose(agent._unfiltered[-1], [-0.4, 0.25], atol=1e-5)
+
+
+def test_voltage_payload_needs_calibration(tmp_path):
+    a = make_agent(tmp_path)
+    faults(a.start_episode, volts_for(1.0, 0.0), code=rpc.BAD_ARGUMENT,
+           match="--calibration")
+    a.start_episode(-1)
+    faults(a.request_stochastic_action, [0.0] * 6, code=rpc.BAD_ARGUMENT,
+           match="--calibration")
+
+
+def test_modes_are_not_mixed(agent):
+    agent.start_episode(-1)
+    faults(agent.request_stochastic_action, volts_for(1.0, 0.0),
+           code=rpc.WRONG_STATE, match="start the episode with the tare")
+    agent.start_episode(volts_for(1.0, 0.0))
+    faults(agent.request_stochastic_action, "0.1_1.0", code=rpc.WRONG_STATE,
+           match="-1")
+
+
+# -- transitions, rewards, training ----------------------------------------------------
+
+
+def test_known_record_gives_known_rewards(tmp_path):
+    a = make_agent(tmp_path, filter="none")
+    a.start_episode(-1)
+    actions = [a.request_stochastic_action("0.2_0.5") for _ in range(3)]
+    assert a.train(0) is True
+    a.wait()
+    rec = np.load(tmp_path / "episodes" / "episode_0001.npz")
+    # Case I/II reward of the next state: -sgn(Cd) Cd^2 - 0.1 Cl^2.
+    np.testing.assert_allclose(rec["reward"], [-0.25 - 0.004] * 2, rtol=1e-6)
+    np.testing.assert_allclose(rec["state"], [[0.5, 0.2]] * 3)  # (Cd, Cl)
+    sent = np.array([[float(x) for x in s.split("_")] for s in actions])
+    np.testing.assert_array_equal(rec["action"], sent.astype(np.float32))
+    buf = a._buffer
+    assert int(buf.size) == 2 and a.episode == 1
+    np.testing.assert_allclose(buf.data.obs[:2], [[0.5, 0.2]] * 2)
+    np.testing.assert_allclose(buf.data.action[:2], sent[:2], rtol=1e-6)
+    np.testing.assert_allclose(buf.data.reward[:2], [-0.254] * 2, rtol=1e-6)
+    assert not bool(buf.data.terminated[:2].any())
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert lines[0].startswith("episode,steps,updates,transitions")
+    assert lines[1].startswith("1,0,0,2,2,")
+
+
+def test_drag_and_power_rewards(tmp_path):
+    a = make_agent(tmp_path / "drag", filter="none", reward="drag")
+    a.start_episode(-1)
+    for cd in ("-0.5", "0.5"):
+        a.request_stochastic_action(f"0.2_{cd}")
+    a.train(0)
+    a.wait()
+    r = np.load(tmp_path / "drag" / "episodes" / "episode_0001.npz")["reward"]
+    np.testing.assert_allclose(r, [-0.25], rtol=1e-6)
+
+    p = make_agent(tmp_path / "power", filter="none", reward="power", cd0=1.171)
+    assert p.config.one_action and p.config.explore_std == 0.01
+    p.start_episode(-1)
+    sent = [p.request_stochastic_action("0.1_0.9") for _ in range(2)]
+    a1, a2 = (float(x) for x in sent[0].split("_"))
+    assert a2 == -a1  # one action a, sent as [-a, a] (eps2 = a eps_max)
+    p.train(0)
+    p.wait()
+    r = np.load(tmp_path / "power" / "episodes" / "episode_0001.npz")["reward"]
+    eps = abs(a1) * 3.66
+    eta = (1.171 - 0.9) - serve.skin_friction_coefficient(
+        serve.TANK_RE_D_SMALL) * math.pi * 0.125 * 2 * eps**3
+    np.testing.assert_allclose(r, [eta], rtol=1e-5)
+    assert p._buffer.data.action.shape[1] == 1
+
+
+def test_kalman_filter_is_applied(tmp_path):
+    a = make_agent(tmp_path)  # kalman by default
+    a.start_episode(-1)
+    a.request_deterministic_action("0.4_1.2")
+    gain = 1.25 / (1.25 + 11.0)  # P- = P0 + Q, K = P- / (P- + R)
+    np.testing.assert_allclose(a._filtered[-1], [gain * 1.2, gain * 0.4], rtol=1e-6)
+    # A fresh episode resets the filter.
+    a.start_episode(-1)
+    a.request_deterministic_action("0.4_1.2")
+    np.testing.assert_allclose(a._filtered[-1], [gain * 1.2, gain * 0.4], rtol=1e-6)
+    assert filters.KalmanParams().q == 0.25
+
+
+def test_training_gate_and_updates(tmp_path):
+    a = make_agent(tmp_path, filter="none")
+    a.start_episode(-1)
+    for i in range(5):  # 4 transitions < one batch of 8
+        a.request_stochastic_action(f"0.{i}_1.0")
+    a.train(20)
+    a.wait()
+    before = a._agent
+    assert int(before.step) == 0
+    a.start_episode(-1)
+    for i in range(10):
+        a.request_stochastic_action(f"0.{i}_1.0")
+    a.train(20)
+    a.save()  # waits for the updates
+    assert int(a._agent.step) == 20 and a.buffer_size == 13
+    rows = (tmp_path / "metrics.csv").read_text().splitlines()[1:]
+    assert [r.split(",")[2] for r in rows] == ["0", "20"]
+    assert math.isfinite(float(rows[1].split(",")[8]))  # critic loss
+    assert (tmp_path / "checkpoints" / "episode_0002" / "checkpoint.msgpack").is_file()
+
+
+def test_training_error_is_reported_on_the_next_call(tmp_path, monkeypatch):
+    a = make_agent(tmp_path, filter="none")
+    for _ in range(2):  # fill the buffer past one batch
+        a.start_episode(-1)
+        for i in range(6):
+            a.request_stochastic_action(f"0.{i}_1.0")
+        a.train(0)
+
+    def broken(*args):
+        raise RuntimeError("simulated failure")
+
+    monkeypatch.setattr(a, "_update", broken)
+    a.start_episode(-1)
+    a.request_stochastic_action("0.1_1.0")
+    a.request_stochastic_action("0.1_1.0")
+    assert a.train(10) is True
+    msg = faults(a.start_episode, -1, code=rpc.INTERNAL, match="simulated failure")
+    assert "episode 3" in msg and "transitions were stored" in msg
+    assert a.start_episode(-1) is True  # reported once, then the server goes on
+    assert a.buffer_size == 11
+
+
+def test_wrong_call_order_and_bad_arguments(tmp_path):
+    a = make_agent(tmp_path)
+    faults(a.request_stochastic_action, "0.1_1.0", code=rpc.WRONG_STATE,
+           match="start_episode")
+    faults(a.train, 10, code=rpc.WRONG_STATE)
+    faults(a.save_eval, 1, 0, code=rpc.WRONG_STATE)
+    for bad in (True, 1.5, "10", -1, [10], 10**12):
+        faults(a.train, bad, code=rpc.BAD_ARGUMENT)
+    for bad in (-2, True, "1", 1.0):
+        faults(a.init, bad, code=rpc.BAD_ARGUMENT)
+    for bad in (0, "-1", True, [], [0.0] * 5):
+        faults(a.start_episode, bad, code=rpc.BAD_ARGUMENT)
+    faults(a.save_eval, -1, 0, code=rpc.BAD_ARGUMENT)
+    msg = faults(a.init, 7, code=rpc.BAD_ARGUMENT, match="episode 7")
+    assert str(tmp_path / "checkpoints") in msg and "none" in msg
+    a.save()
+    msg = faults(a.restore, 3, code=rpc.BAD_ARGUMENT, match="holds episodes 0")
+    a.start_episode(-1)
+    a.request_stochastic_action("0.1_1.0")
+    a.train(0)
+    faults(a.train, 0, code=rpc.WRONG_STATE, match="already")
+    faults(a.request_deterministic_action, "0.1_1.0", code=rpc.WRONG_STATE)
+    assert a.save_eval(1, 2) is True  # the record of the trained episode stands
+    ev = np.load(tmp_path / "eval" / "episode_0001_2.npz")
+    assert ev["action"].shape == (1, 2)
+    methods = a.methods()
+    faults(methods["train"], code=rpc.BAD_ARGUMENT, match="one argument")
+    faults(methods["save_eval"], 1, code=rpc.BAD_ARGUMENT, match="two")
+    assert methods["save"]() is True and methods["save"](1000, "x") is True
+
+
+def test_fresh_init_and_restore_in_process(tmp_path):
+    a = make_agent(tmp_path, filter="none")
+    assert a.init(-1) is False
+    a.start_episode(-1)
+    for i in range(9):
+        a.request_stochastic_action(f"0.{i}_1.0")
+    a.train(20)
+    a.save(0)
+    a.start_episode(-1)
+    want = a.request_deterministic_action("0.3_0.9")
+    b = make_agent(tmp_path, filter="none")
+    assert b.init(1) is True
+    assert b.episode == 1 and b.buffer_size == 8 and int(b._agent.step) == 20
+    b.start_episode(-1)
+    assert b.request_deterministic_action("0.3_0.9") == want
+    assert b.init(-1) is False and b.episode == 0 and b.buffer_size == 0
+    c = AgentServer(ServeConfig(run_dir=str(tmp_path), **{**TINY, "hidden": (8,)}),
+                    warm_up=False)
+    faults(c.restore, 1, code=rpc.BAD_ARGUMENT, match="does not fit")
+
+
+def test_requests_are_fast_after_warm_up(agent):
+    agent.start_episode(-1)
+    times = []
+    for i in range(60):
+        t0 = time.perf_counter()
+        agent.request_stochastic_action(f"0.{i % 10}_1.1")
+        times.append(time.perf_counter() - t0)
+    assert np.median(times) < 5e-3  # ~0.1 ms measured; a retrace would be ~50 ms
+
+
+# -- a real server in a subprocess -----------------------------------------------------
+
+
+class Served:
+    """A ``python -m agents.serve`` subprocess; :meth:`ready` waits for its URL."""
+
+    def __init__(self, args, log_path, env=None):
+        self.log_path = log_path
+        self.log = open(log_path, "w")  # a file: a full pipe would block the server
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "agents.serve", *args],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=self.log, text=True, env=env,
+        )
+        self.url = None
+
+    def ready(self, timeout=120):
+        if self.url is None:
+            sel = selectors.DefaultSelector()
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            line = self.proc.stdout.readline() if sel.select(timeout) else ""
+            if not line.startswith("agent server listening on http://"):
+                self.close()
+                pytest.fail(f"no listening line ({line!r}); log:\n"
+                            f"{Path(self.log_path).read_text()}")
+            self.url = line.split(" on ")[1].strip()
+            self.port = int(self.url.rsplit(":", 1)[1].strip("/"))
+        return self
+
+    def client(self, token=None):
+        return rpc.connect(self.url, token=token, timeout=60)
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc.stdout.close()
+        self.log.close()
+
+
+def env_without_token():
+    env = dict(os.environ)
+    env.pop("JAXFLOW_TOKEN", None)
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    return env
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run = tmp_path_factory.mktemp("served")
+    np.savetxt(run / "cal.txt", CAL, header="example calibration, lbf per volt")
+    return run
+
+
+@pytest.fixture(scope="module", autouse=True)
+def launched(run_dir):
+    """Both servers start with the module, so they compile while the in-process
+    tests run: ``first`` (case I, with the calibration) and ``second`` (a token,
+    restoring the first's checkpoint later)."""
+    token_env = env_without_token()
+    token_env["JAXFLOW_TOKEN"] = "s3cret"
+    servers = {
+        "first": Served(["--port", "0", "--run-dir", str(run_dir), "--case", "I",
+                         "--calibration", str(run_dir / "cal.txt"), *TINY_ARGS],
+                        run_dir / "first.log", env_without_token()),
+        "second": Served(["--port", "0", "--run-dir", str(run_dir / "second"),
+                          "--case", "I", *TINY_ARGS], run_dir / "second.log",
+                         token_env),
+    }
+    yield servers
+    for server in servers.values():
+        server.close()
+
+
+@pytest.fixture
+def first(launched):
+    return launched["first"].ready()
+
+
+def test_served_episodes_string_and_voltage_modes(first, run_dir):
+    c = first.client()
+    assert c.init(-1) is False
+    # A string (simulation) episode, as the published Lily-Pad client runs it.
+    assert c.start_episode(-1) is True
+    for i in range(12):
+        a = c.request_stochastic_action(f"{0.01 * i}_1.{i}E0")
+        assert isinstance(a, str)
+        a1, a2 = (float(x) for x in a.split("_"))
+        assert -1 <= a1 <= 1 and -1 <= a2 <= 1
+    t0 = time.perf_counter()
+    assert c.train(3000) is True
+    t_train = time.perf_counter() - t0
+    # The updates run after train returned: their metrics row is not written yet.
+    assert not (run_dir / "metrics.csv").exists()
+    # A voltage (tank) episode: the next start_episode waits for the training.
+    t0 = time.perf_counter()
+    assert c.start_episode(volts_for(1.171, 0.0, n=100)) is True
+    t_start = time.perf_counter() - t0
+    assert (run_dir / "metrics.csv").is_file()
+    assert t_train < 0.5 and t_start > t_train, (t_train, t_start)
+    for i in range(12):
+        a = c.request_stochastic_action(volts_for(1.0 - 0.01 * i, 0.1, n=100))
+        assert isinstance(a, list) and len(a) == 2
+        assert all(isinstance(x, float) and -1 <= x <= 1 for x in a)
+    assert c.train(100) is True
+    assert c.save(1000) is True  # the Lily-Pad client passes its step count
+    assert (run_dir / "checkpoints" / "episode_0002" / "checkpoint.msgpack").is_file()
+    rows = (run_dir / "metrics.csv").read_text().splitlines()
+    assert [r.split(",")[:4] for r in rows[1:]] == [["1", "3000", "3000", "11"],
+                                                    ["2", "100", "100", "11"]]
+    assert c.start_episode(-1) is True
+    first.reference = c.request_deterministic_action("0.05_1.05")
+
+
+def test_served_faults(first):
+    c = first.client()
+    c.init(-1)
+    with pytest.raises(xmlrpc.client.Fault) as info:
+        c.request_stochastic_action("0.1_1.0")
+    assert info.value.faultCode == rpc.WRONG_STATE
+    c.start_episode(-1)
+    for bad in ("0.1", "nan_1", "1_2_3", [0.0] * 7, [0.0, "x"] * 3):
+        with pytest.raises(xmlrpc.client.Fault) as info:
+            c.request_stochastic_action(bad)
+        assert info.value.faultCode == rpc.BAD_ARGUMENT
+        assert "Traceback" not in info.value.faultString
+    with pytest.raises(xmlrpc.client.Fault) as info:
+        c.no_such_method(1)
+    assert "not supported" in info.value.faultString
+    with pytest.raises(xmlrpc.client.Fault) as info:
+        c.train()
+    assert info.value.faultCode == rpc.BAD_ARGUMENT
+
+
+BOMB = b"""<?xml version="1.0"?>
+<!DOCTYPE lolz [<!ENTITY lol "lollollollollollollollollollol">
+<!ENTITY lol2 "&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;">
+<!ENTITY lol3 "&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;&lol2;">
+<!ENTITY lol4 "&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;&lol3;">
+<!ENTITY lol5 "&lol4;&lol4;&lol4;&lol4;&lol4;&lol4;&lol4;&lol4;&lol4;&lol4;">
+<!ENTITY lol6 "&lol5;&lol5;&lol5;&lol5;&lol5;&lol5;&lol5;&lol5;&lol5;&lol5;">
+<!ENTITY lol7 "&lol6;&lol6;&lol6;&lol6;&lol6;&lol6;&lol6;&lol6;&lol6;&lol6;">
+<!ENTITY lol8 "&lol7;&lol7;&lol7;&lol7;&lol7;&lol7;&lol7;&lol7;&lol7;&lol7;">
+<!ENTITY lol9 "&lol8;&lol8;&lol8;&lol8;&lol8;&lol8;&lol8;&lol8;&lol8;&lol8;">]>
+<methodCall><methodName>request_stochastic_action</methodName>
+<params><param><value><string>&lol9;</string></value></param></params></methodCall>
+"""
+
+
+def test_entity_bomb_is_refused(first):
+    conn = http.client.HTTPConnection("127.0.0.1", first.port, timeout=30)
+    conn.request("POST", "/", body=BOMB, headers={"Content-Type": "text/xml"})
+    reply = conn.getresponse().read()
+    conn.close()
+    assert b"<fault>" in reply
+    c = first.client()
+    assert c.start_episode(-1) is True  # still answering
+
+
+def test_second_server_restores_with_token(first, launched, run_dir):
+    reference = getattr(first, "reference", None)
+    if reference is None:
+        pytest.skip("needs test_served_episodes_string_and_voltage_modes")
+    # The second server's run folder gets the first one's checkpoint.
+    shutil.copytree(run_dir / "checkpoints", run_dir / "second" / "checkpoints")
+    second = launched["second"].ready()
+    with pytest.raises(xmlrpc.client.ProtocolError) as info:
+        second.client().init(2)
+    assert info.value.errcode == 401
+    with pytest.raises(xmlrpc.client.ProtocolError):
+        second.client(token="wrong").init(2)
+    c = second.client(token="s3cret")
+    assert c.init(2) is True
+    assert c.start_episode(-1) is True
+    assert c.request_deterministic_action("0.05_1.05") == reference
+
+
+def test_bad_options_exit_2(tmp_path):
+    bad_cal = tmp_path / "bad_cal.txt"
+    np.savetxt(bad_cal, CAL[:5])
+    cases = [(["--host", "0.0.0.0"], "token"),
+             (["--case", "I", "--filter", "none"], "--case I"),
+             (["--batch", "0"], "batch_size"),
+             (["--calibration", "/no/such/file"], "no file"),
+             (["--calibration", str(bad_cal)], "6x6"),
+             (["--explore-std", "-1"], "explore_std")]
+    procs = [  # concurrently: each pays the interpreter and jax import
+        subprocess.Popen(
+            [sys.executable, "-m", "agents.serve", "--port", "0", "--run-dir",
+             str(tmp_path), *args],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env=env_without_token(),
+        )
+        for args, _ in cases
+    ]
+    for proc, (args, words) in zip(procs, cases, strict=True):
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2, (args, err)
+        assert words in err, (args, err)
+        assert "listening" not in out
