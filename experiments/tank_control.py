@@ -48,6 +48,9 @@ TASKS = ("drag", "power")
 REFERENCES = ("paper", "surrogate")
 #: The paper's tank results (Fan et al., Sec. 4): Cd0 at rest, best static Cd*.
 PAPER_TANK = {"cd0": 1.171, "cd_star": 0.72}
+#: Settings that may change on --resume: the tank's address and how patiently to
+#: talk to it.
+OPERATIONAL = ("tank", "retries", "timeout_s")
 #: The late window starts this long after control goes live (tank seconds): about
 #: five response times of the wake, as t >= t_start + 5 D/U does in simulation.
 LATE_S = 5.0
@@ -294,6 +297,18 @@ def check_run_dir(path: pathlib.Path, resume: bool) -> None:
         )
 
 
+def check_same_rig(config: dict, facts: dict) -> None:
+    """Refuse to resume against a tank whose facts (tow, rates, geometry) differ
+    from the run's: the episodes, the buffer and the rewards depend on them."""
+    stored = config.get("tank", {})
+    for key, value in stored.items():
+        if key in facts and facts[key] != value:
+            raise SettingsError(
+                f"--resume: the tank's {key} is {facts[key]!r}, the run was made "
+                f"with {value!r}; resume against the same rig"
+            )
+
+
 def settings_from_run(path: pathlib.Path) -> TankSettings:
     stored = json.loads((pathlib.Path(path) / "config.json").read_text())["settings"]
     return TankSettings.from_dict(stored)
@@ -435,6 +450,8 @@ def run(
     if resume:
         stored = settings_from_run(run_dir)
         for key, value in stored.to_dict().items():
+            if key in OPERATIONAL:
+                continue
             if value != settings.to_dict()[key]:
                 raise SettingsError(
                     f"--resume: setting {key!r} is {value!r} in the run folder but "
@@ -442,6 +459,8 @@ def run(
                 )
     run_dir.mkdir(parents=True, exist_ok=True)
     exp = TankExperiment(settings, token=token)
+    if resume:
+        check_same_rig(json.loads((run_dir / "config.json").read_text()), exp.facts)
     if not resume:
         _atomic_text(
             run_dir / "config.json",

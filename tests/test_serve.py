@@ -3,8 +3,6 @@ training, checkpoints, and a real server in a subprocess driven as the lab would
 
 import http.client
 import math
-import os
-import selectors
 import shutil
 import subprocess
 import sys
@@ -14,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import servers
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -366,51 +365,21 @@ def test_requests_are_fast_after_warm_up(agent):
 # -- a real server in a subprocess -----------------------------------------------------
 
 
-class Served:
+class Served(servers.Served):
     """A ``python -m agents.serve`` subprocess; :meth:`ready` waits for its URL."""
 
     def __init__(self, args, log_path, env=None):
-        self.log_path = log_path
-        self.log = open(log_path, "w")  # a file: a full pipe would block the server
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "agents.serve", *args],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=self.log, text=True, env=env,
+        super().__init__(
+            "agents.serve", args, "agent server listening on http://",
+            env=env, log_path=log_path,
         )
-        self.url = None
-
-    def ready(self, timeout=120):
-        if self.url is None:
-            sel = selectors.DefaultSelector()
-            sel.register(self.proc.stdout, selectors.EVENT_READ)
-            line = self.proc.stdout.readline() if sel.select(timeout) else ""
-            if not line.startswith("agent server listening on http://"):
-                self.close()
-                pytest.fail(f"no listening line ({line!r}); log:\n"
-                            f"{Path(self.log_path).read_text()}")
-            self.url = line.split(" on ")[1].strip()
-            self.port = int(self.url.rsplit(":", 1)[1].strip("/"))
-        return self
 
     def client(self, token=None):
         return rpc.connect(self.url, token=token, timeout=60)
 
-    def close(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.proc.stdout.close()
-        self.log.close()
-
 
 def env_without_token():
-    env = dict(os.environ)
-    env.pop("JAXFLOW_TOKEN", None)
-    env.setdefault("JAX_PLATFORMS", "cpu")
-    return env
+    return servers.clean_env()
 
 
 @pytest.fixture(scope="module")

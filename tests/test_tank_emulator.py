@@ -13,18 +13,16 @@ import contextlib
 import http.client
 import json
 import math
-import os
 import pathlib
-import select
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import xmlrpc.client
 
 import numpy as np
 import pytest
+import servers
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -49,45 +47,15 @@ def _command(*args: str) -> list[str]:
 
 
 def _env(**extra) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    env.pop("JAXFLOW_TOKEN", None)
-    env.update(extra)
-    return env
+    return servers.clean_env(**extra)
 
 
 @contextlib.contextmanager
 def emulator(*args: str, env: dict | None = None, startup_s: float = 30.0):
     """A tank emulator subprocess on a free port; yields its URL; always killed."""
-    # stderr to a file: a pipe nobody reads could fill and block the server.
-    errors = tempfile.TemporaryFile(mode="w+")
-    proc = subprocess.Popen(
-        _command("--port", "0", *args),
-        cwd=ROOT,
-        env=env or _env(),
-        stdout=subprocess.PIPE,
-        stderr=errors,
-        text=True,
-    )
-    try:
-        ready, _, _ = select.select([proc.stdout], [], [], startup_s)
-        line = proc.stdout.readline() if ready else ""
-        if not line.startswith("tank emulator listening on http://"):
-            proc.kill()
-            proc.wait(timeout=5)
-            errors.seek(0)
-            tail = errors.read()[-2000:]
-            raise AssertionError(f"emulator did not start: {line!r} {tail}")
-        yield line.split()[-1]
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-        proc.stdout.close()
-        errors.close()
+    with servers.emulator(*args, env=env or _env()) as served:
+        served.ready(startup_s)
+        yield served.url
 
 
 def read_log(path: pathlib.Path) -> list[dict]:
