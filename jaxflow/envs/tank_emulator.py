@@ -743,16 +743,24 @@ def _parse_action(reply, mode: str, where: str) -> tuple[float, float]:
     return values[0], values[1]
 
 
-def _call(proxy, method: str, *args, where: str):
-    try:
-        return getattr(proxy, method)(*args)
-    except xmlrpc.client.Fault as err:
-        raise AgentError(
-            f"{where}: the agent faulted on {method} (code {err.faultCode}): "
-            f"{err.faultString}"
-        ) from None
-    except (OSError, xmlrpc.client.ProtocolError) as err:
-        raise AgentError(f"{where}: calling {method} failed: {err}") from None
+def _call(proxy, method: str, *args, where: str, wait_s: float = 0.0):
+    """One call; refused connections are retried for ``wait_s`` seconds (a lab
+    client started beside its agent server waits while the server compiles)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return getattr(proxy, method)(*args)
+        except ConnectionRefusedError as err:
+            if time.monotonic() >= deadline:
+                raise AgentError(f"{where}: calling {method} failed: {err}") from None
+            time.sleep(0.25)
+        except xmlrpc.client.Fault as err:
+            raise AgentError(
+                f"{where}: the agent faulted on {method} (code {err.faultCode}): "
+                f"{err.faultString}"
+            ) from None
+        except (OSError, xmlrpc.client.ProtocolError) as err:
+            raise AgentError(f"{where}: calling {method} failed: {err}") from None
 
 
 def _expect_true(reply, method: str, where: str) -> None:
@@ -828,7 +836,9 @@ def drive_agent(
     results: list[dict] = []
 
     start = -1 if resume_from is None else int(resume_from)
-    resumed = _call(proxy, "init", start, where="init")
+    # A lab client started beside its agent server waits for it to listen (the
+    # server compiles its programs first); any other failure is final.
+    resumed = _call(proxy, "init", start, where="init", wait_s=min(timeout, 60.0))
     if not isinstance(resumed, bool) or (resume_from is not None and not resumed):
         raise AgentError(
             f"init({start}): the agent answered {resumed!r:.80}; expected "
