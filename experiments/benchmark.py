@@ -300,6 +300,9 @@ def main(argv=None):
     tr.add_argument("--t-end", type=float, default=130.0)
     tr.add_argument("--cells-per-d", type=int, default=24)
     tr.add_argument("--json", type=pathlib.Path)
+    tk = sub.add_parser("tank", help="the tank link's cost per control step")
+    tk.add_argument("--steps", type=int, default=500)
+    tk.add_argument("--json", type=pathlib.Path)
     args = p.parse_args(argv)
     for name in ("repeats", "steps", "actions", "updates", "batch", "seeds",
                  "capacity", "episodes"):
@@ -312,6 +315,10 @@ def main(argv=None):
         result = bench_env(args)
     elif args.what == "train":
         result = bench_train(args)
+    elif args.what == "tank":
+        from experiments import bench_tank
+
+        result = bench_tank.run(args)
     else:
         result = bench_td3.run(args)
     if getattr(args, "json", None):
