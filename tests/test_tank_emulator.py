@@ -141,11 +141,23 @@ def test_static_power_optimum_near_0_8():
     etas = ts.static_eta(grid)
     assert grid[np.argmax(etas)] == pytest.approx(s, abs=1e-3)
     assert etas.max() == pytest.approx(eta, abs=1e-6)
-    # The closed form of the docstring (0.3735 is rounded).
+    # The closed form of the docstring (0.3735 is rounded), and the optimum at 0.8.
     pos = grid[grid >= 0]
+    g = 0.5 * pos - 0.40663 * pos**2 + 0.90663 * pos**3
     np.testing.assert_allclose(
-        ts.static_eta(pos), 0.451 * pos**2 - 0.3735 * pos**3, atol=2e-4
+        ts.static_eta(pos), 0.451 * g - 0.3735 * pos**3, atol=2e-4
     )
+    assert s == pytest.approx(0.8, abs=1e-6)
+
+
+def test_static_drag_falls_at_first_order_from_rest():
+    # Along eps2 = -eps1 the slope at rest is -0.451 * 0.5 / 2 per unit of x2 (the
+    # measured trend of Fan et al. Fig. 2c falls from rest), the same from both sides.
+    h = 1e-6
+    up, _ = ts.static_coefficients(-h, h)
+    down, _ = ts.static_coefficients(h, -h)
+    assert (up - 1.171) / h == pytest.approx(-0.2255, rel=1e-4)
+    assert (down - 1.171) / -h == pytest.approx(-0.2255, rel=1e-4)
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, 1.5, -1.01])
@@ -206,11 +218,14 @@ def test_control_suppresses_shedding():
 
 
 def test_noise_std_of_interval_averages():
-    tank = ts.TankSurrogate(ts.TankFacts(), 7)
-    outs = [tank.advance(0.3, -0.2) for _ in range(1500)]
-    err = np.array([(o["cd"] - o["cd_clean"], o["cl"] - o["cl_clean"]) for o in outs])
-    np.testing.assert_allclose(err.std(axis=0), math.sqrt(11.0), rtol=0.10)
-    assert tank.sample_std == pytest.approx(math.sqrt(11.0) * 10.0)
+    for std in (ts.DEFAULT_NOISE_STD, math.sqrt(11.0)):
+        tank = ts.TankSurrogate(ts.TankFacts(), 7, noise_std=std)
+        outs = [tank.advance(0.3, -0.2) for _ in range(1500)]
+        err = np.array(
+            [(o["cd"] - o["cd_clean"], o["cl"] - o["cl_clean"]) for o in outs]
+        )
+        np.testing.assert_allclose(err.std(axis=0), std, rtol=0.10)
+        assert tank.sample_std == pytest.approx(std * 10.0)
     assert outs[0]["samples"].shape == (100, 2)
     assert tank.samples_recorded == 1500 * 100
 

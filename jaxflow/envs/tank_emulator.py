@@ -41,7 +41,7 @@ import numpy as np
 
 from jaxflow import rpc
 from jaxflow.envs.tank_surrogate import (
-    PAPER_NOISE_VAR,
+    DEFAULT_NOISE_STD,
     TankFacts,
     TankSurrogate,
     coefficients_to_volts,
@@ -119,7 +119,7 @@ class TankEmulator:
         backend=None,
         *,
         seed: int = 0,
-        noise_std: float = math.sqrt(PAPER_NOISE_VAR),
+        noise_std: float = DEFAULT_NOISE_STD,
         speedup: float = 1.0,
         lockstep: bool = False,
         watchdog_s: float = 2.0,
@@ -624,7 +624,7 @@ class CfdBackend:
         facts: TankFacts,
         seed: int = 0,
         *,
-        noise_std: float = math.sqrt(PAPER_NOISE_VAR),
+        noise_std: float = DEFAULT_NOISE_STD,
         preset: str = "paper",
         cells_per_d: int = 24,
     ):
@@ -782,7 +782,7 @@ def drive_agent(
     lockstep: bool = False,
     facts: TankFacts | None = None,
     seed: int = 0,
-    noise_std: float = math.sqrt(PAPER_NOISE_VAR),
+    noise_std: float = DEFAULT_NOISE_STD,
     resume_from: int | None = None,
     token: str | None = None,
     timeout: float = 600.0,
@@ -1015,8 +1015,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--noise-std",
         type=float,
-        default=math.sqrt(PAPER_NOISE_VAR),
-        help="std of the 10 Hz averages' noise (default sqrt(11))",
+        default=DEFAULT_NOISE_STD,
+        help="std of the 10 Hz averages' noise (default 0.3; the published Kalman "
+        "filter's R = 11 is 3.32)",
     )
     p.add_argument(
         "--backend",

@@ -14,24 +14,32 @@ plausibly in between. What it reproduces (its calibration targets):
   ``x2 = eps2/eps_max`` in [-1, 1]^2, ``u = (x2 - x1)/2`` (the anti-diagonal component,
   +1 at the drag optimum ``x2 = -x1 = 1``) and ``v = (x1 + x2)/2``::
 
-      Cd = 1.171 - 0.451 u^2 + 0.10 v^2     (u >= 0)
-      Cd = 1.171 + 0.529 u^2 + 0.10 v^2     (u <  0)
+      Cd = 1.171 - 0.451 g(u) + 0.10 v^2             (u >= 0)
+      Cd = 1.171 - 0.2255 u + 0.3035 u^2 + 0.10 v^2  (u <  0)
+      g(u) = 0.5 u - 0.40663 u^2 + 0.90663 u^3
       Cl = 0.8 v
 
   giving Cd0 = 1.171 at rest (the star of Fig. 3a), the minimum Cd* = 0.72 at
   eps2 = -eps1 = eps_max (with Cl = 0), the maximum 1.70 at eps1 = -eps2 = eps_max (the
   "1.7 to 0.72" of §3.1), and Cl = 0 along the anti-diagonal (the dashed contour of
-  Fig. 3b);
+  Fig. 3b). The drag falls at first order from rest (g'(0) = 0.5; Cd is smooth,
+  C^1, across u = 0), as the measured trend along eps2 = -eps1 does (Fan et al. Fig.
+  2c, after Schulmeister et al. 2017); a map flat at rest (Cd quadratic in u, this
+  module's first version) hid the direction of improvement from an agent starting
+  near zero rotation, and TD3 had not reached 95 % of the reduction after 12 tows
+  even without noise (RESULTS.md);
 * the power optimum of static control (Fig. 4a, "eps2/eps_max ~ 0.8"): with the
   paper's eta = (Cd0 - Cd) - C_f (pi d/D)(|eps1|^3 + |eps2|^3), C_f = 0.0097 and
   eps_max = 3.66, the anti-diagonal ``x2 = -x1 = s`` gives
-  ``eta(s) = 0.451 s^2 - 0.3735 s^3``, largest at s = 0.805
+  ``eta(s) = 0.451 g(s) - 0.3735 s^3``, largest at s = 0.800: g's two upper
+  coefficients are fixed by g(1) = 1 and eta'(0.8) = 0
   (:func:`static_eta`, :func:`best_static_eta`);
 * the dynamics of one tow (:class:`TankSurrogate`): a first-order lag (1 s) of the
   forces toward the static map, vortex shedding at St = 0.2 suppressed by control
   (the paper's explanation of the drag reduction), and sensor noise whose 10 Hz
-  averages have the variance R = 11 that the paper's Kalman filter assumes (published
-  code), which makes the unfiltered signal as hard as the paper's case II;
+  averages have a std of 0.3 by default (the variance R = 11 that the published
+  code's Kalman filter assumes, std 3.32, left TD3 nowhere near the optimum after
+  the tows in which the paper's case I converged; see ``DEFAULT_NOISE_STD``);
 * the sensor's raw voltages (:func:`coefficients_to_volts`,
   :func:`volts_to_coefficients`): the published server's conversion, a 6x6 calibration
   matrix to pounds-force, then newtons, then coefficients with 0.5 rho U^2 D L.
@@ -60,11 +68,23 @@ CD0 = 1.171
 CD_FALL = 0.451  # 1.171 - 0.72
 CD_RISE = 0.529  # 1.70 - 1.171
 CD_COROTATION = 0.10
+#: g(u) = G1 u + G2 u^2 + G3 u^3 (u >= 0): G1 the first-order fall from rest; G2, G3
+#: from g(1) = 1 and the static power optimum eta'(0.8) = 0 with C_f = 0.0097,
+#: eps_max = 3.66, d/D = 1/8 (module docstring).
+G1 = 0.5
+G3 = (1.92 * 2 * 0.0097 * math.pi * 0.125 * 3.66**3 / CD_FALL - 1.46) / 0.32 + 0.5
+G2 = 1.0 - G1 - G3
 CL_SLOPE = 0.8
 #: C_f = 0.027 / Re_d^(1/7) at the tank's Re_d ~ 1270 (Fan et al. 2020, §3.2).
 TANK_C_F = 0.0097
 #: The R of the published code's Kalman filter: variance of the 10 Hz measurements.
 PAPER_NOISE_VAR = 11.0
+#: Default std of the sensor noise of one 10 Hz average. At the filter's R = 11 (std
+#: 3.32) and at 1.0, no case I seed came within 95 % of the drag reduction in 12
+#: tows (RESULTS.md, measured on this module's first map), while the paper's case I
+#: converged in about 10: its sensor was quieter than R says. 0.3, the size of the
+#: shedding's lift oscillation, leaves the filter work to do.
+DEFAULT_NOISE_STD = 0.3
 
 
 def _is_real(x) -> bool:
@@ -204,9 +224,10 @@ def static_coefficients(x1, x2) -> tuple[np.ndarray, np.ndarray]:
 
     ``x1 = eps1/eps_max``, ``x2 = eps2/eps_max`` in [-1, 1], any broadcastable shapes.
     The surrogate map of the module docstring: ``u = (x2 - x1)/2``, ``v = (x1 + x2)/2``,
-    ``Cd = 1.171 - 0.451 u^2`` (u >= 0) or ``1.171 + 0.529 u^2`` (u < 0), plus
-    ``0.10 v^2``; ``Cl = 0.8 v``. Calibrated to Cd0 = 1.171, Cd* = 0.72 at (-1, 1) and
-    1.70 at (1, -1); not a fit to the measured map.
+    ``Cd = 1.171 - 0.451 g(u)`` (u >= 0) or ``1.171 - 0.2255 u + 0.3035 u^2``
+    (u < 0), plus ``0.10 v^2``; ``Cl = 0.8 v``. Calibrated to Cd0 = 1.171, Cd* = 0.72
+    at (-1, 1), 1.70 at (1, -1) and the power optimum at 0.8; not a fit to the
+    measured map.
     """
     x1 = _check_unit_box("x1", x1)
     x2 = _check_unit_box("x2", x2)
@@ -214,8 +235,10 @@ def static_coefficients(x1, x2) -> tuple[np.ndarray, np.ndarray]:
     v = 0.5 * (x1 + x2)
     # Counter-rotation with each outer surface moving downstream (u > 0) reattaches
     # the boundary layer and cuts the drag; the opposite sense widens the wake.
-    slope = np.where(u >= 0, -CD_FALL, CD_RISE)
-    cd = CD0 + slope * u**2 + CD_COROTATION * v**2
+    fall = CD_FALL * u * (G1 + u * (G2 + u * G3))
+    # u < 0: the same slope at rest, then up to 1.70 at u = -1.
+    rise = -CD_FALL * G1 * u + (CD_RISE - CD_FALL * G1) * u**2
+    cd = CD0 + np.where(u >= 0, -fall, rise) + CD_COROTATION * v**2
     cl = CL_SLOPE * v
     return cd, cl
 
@@ -228,7 +251,7 @@ def static_eta(
     |eps2|^3)``.
 
     With the defaults (the tank's C_f = 0.0097, eps_max = 3.66, d/D = 1/8) this is
-    ``0.451 s^2 - 0.3735 s^3`` for s >= 0.
+    ``0.451 g(s) - 0.3735 s^3`` for s >= 0.
     """
     s = _check_unit_box("s", s)
     cd, _ = static_coefficients(-s, s)
@@ -241,14 +264,20 @@ def best_static_eta(
 ) -> tuple[float, float]:
     """``(s*, eta*)``: the best static control on the anti-diagonal, in closed form.
 
-    For s >= 0, ``eta = a s^2 - b s^3`` with ``a = 0.451`` and ``b = 2 C_f pi (d/D)
-    eps_max^3``, so ``s* = min(1, 2a / 3b)`` (0.805 for the tank, Fig. 4a's ~0.8); s < 0
-    only raises the drag.
+    For s >= 0, ``eta = 0.451 g(s) - b s^3`` with ``b = 2 C_f pi (d/D) eps_max^3``:
+    a cubic, whose largest value on [0, 1] is at a root of its derivative or at s = 1
+    (0.800 for the tank, Fig. 4a's ~0.8); s < 0 only raises the drag.
     """
-    a = CD_FALL
     b = 2.0 * c_f * math.pi * d_ratio * eps_max**3
-    s = 1.0 if b <= 0 else min(1.0, 2.0 * a / (3.0 * b))
-    return float(s), float(static_eta(s, c_f, eps_max=eps_max, d_ratio=d_ratio))
+    # eta'(s) = 0.451 (G1 + 2 G2 s + 3 G3 s^2) - 3 b s^2
+    roots = np.roots([3.0 * (CD_FALL * G3 - b), 2.0 * CD_FALL * G2, CD_FALL * G1])
+    candidates = [1.0] + [
+        float(r.real) for r in roots if abs(r.imag) < 1e-12 and 0.0 <= r.real <= 1.0
+    ]
+    etas = [float(static_eta(c, c_f, eps_max=eps_max, d_ratio=d_ratio))
+            for c in candidates]
+    i = int(np.argmax(etas))
+    return float(candidates[i]), etas[i]
 
 
 # -- the dynamics of one tow -----------------------------------------------------------
@@ -269,9 +298,8 @@ class TankSurrogate:
       Schulmeister et al. 2017); a random phase per tow;
     * sensor noise drawn per DAQ sample (``daq_hz``), independent in Cd and Cl, with
       per-sample std ``noise_std * sqrt(n_daq)`` so that the average over a control
-      interval has std ``noise_std``. The default sqrt(11) is the R = 11 that the
-      published code's Kalman filter assumes: unfiltered, the agent faces the paper's
-      case II.
+      interval has std ``noise_std`` (default ``DEFAULT_NOISE_STD``, 0.3; the
+      published filter's R = 11, std 3.32, is ``noise_std=math.sqrt(11)``).
 
     Deterministic given ``seed`` (and the sequence of calls).
     """
@@ -281,7 +309,7 @@ class TankSurrogate:
         facts: TankFacts | None = None,
         seed: int = 0,
         *,
-        noise_std: float = math.sqrt(PAPER_NOISE_VAR),
+        noise_std: float = DEFAULT_NOISE_STD,
         lag_s: float = 1.0,
         strouhal: float = 0.2,
         shedding_cl: float = 0.3,
