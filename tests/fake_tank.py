@@ -4,7 +4,9 @@ environment's tests (the full emulator is ``jaxflow.envs.tank_emulator``).
 Lockstep: every ``tank.step`` advances one control interval at once. The forces are
 a known function of the command (``cd = 1 - 0.3 (a2 - a1) / 2``, ``cl = 0.1 (a1 +
 a2)``), so tests can check what the agent saw. ``abort_at = (episode, live_step)``
-answers that step with an ABORTED fault, as the watchdog does.
+answers that step with an ABORTED fault, as the watchdog does; ``late_at`` makes
+the tank's clock lose an interval at that step, as a paced tank does when a step
+arrives after its tick.
 """
 
 import threading
@@ -18,7 +20,7 @@ class FakeTank:
         self.state, self.episode, self.t = "idle", 0, 0.0
         self.steps = 0  # tank.step calls, all tows
         self.commands = []  # (episode, t, a1, a2) of live steps
-        self.abort_at = None
+        self.abort_at = self.late_at = None
         self.server = None
 
     def info(self):
@@ -47,7 +49,10 @@ class FakeTank:
             self.commands.append((self.episode, self.t, a1, a2))
         else:
             a1 = a2 = 0.0
-        self.t = round(self.t + 1.0 / self.hz, 9)
+        lost = self.t >= self.still_s - 1e-9 and self.late_at == (
+            self.episode, live_step
+        )
+        self.t = round(self.t + (2.0 if lost else 1.0) / self.hz, 9)
         live = self.still_s < self.t <= self.tow_s + 1e-9
         return dict(
             t=self.t, cd=1.0 - 0.3 * (a2 - a1) / 2, cl=0.1 * (a1 + a2),

@@ -32,7 +32,7 @@ def _state(trainer):
 
 def test_trainer_drives_the_tank_tow_by_tow():
     tank, url = serve()
-    env = make_tank_env(url)
+    env = make_tank_env(url, spare_s=0.0)
     assert env.n_actions == 15  # (2.0 - 0.5) s at 10 Hz
     trainer = _trainer(env)
     state = _state(trainer)
@@ -70,7 +70,7 @@ def test_trainer_drives_the_tank_tow_by_tow():
 
 def test_kalman_filter_wraps_the_tank():
     tank, url = serve()
-    env = KalmanFilterObservation(make_tank_env(url))
+    env = KalmanFilterObservation(make_tank_env(url, spare_s=0.0))
     params = FilteredParams(env=env.env.default_params)
     trainer = _trainer(env, params)
     results = []
@@ -95,7 +95,7 @@ def test_more_than_one_tank_is_refused_with_the_reason():
 def test_watchdog_abort_raises_after_the_call_and_stores_nothing(tmp_path):
     tank, url = serve()
     tank.abort_at = (2, 7)
-    env = make_tank_env(url)
+    env = make_tank_env(url, spare_s=0.0)
     trainer = _trainer(env)
     state = _state(trainer)
     with pytest.raises(TankAborted, match="watchdog.*episode 2, live step 7") as err:
@@ -109,6 +109,27 @@ def test_watchdog_abort_raises_after_the_call_and_stores_nothing(tmp_path):
     assert tank.state in ("idle", "aborted")
     tank.state = "idle"
     env.client.call("tank.start_episode")
+
+
+def test_a_late_step_costs_a_spare_interval_not_the_tow():
+    tank, url = serve(tow_s=4.0)  # 35 live intervals
+    env = make_tank_env(url, spare_s=1.0)
+    assert env.n_actions == 25
+    tank.late_at = (1, 5)  # the tank's clock loses one interval at live step 5
+    trainer = _trainer(env)
+    results = []
+    train_loop(
+        trainer, TD3Params(), _state(trainer), n_episodes=1,
+        on_episode=lambda s, r: results.append(r),
+    )
+    assert results[0].logs["cd"].shape == (1, 25)
+    # Without the spare the same lateness ends the tow early: an aborted episode.
+    tank2, url2 = serve(tow_s=4.0)
+    tank2.late_at = (1, 5)
+    env2 = make_tank_env(url2, spare_s=0.0)
+    trainer2 = _trainer(env2)
+    with pytest.raises(TankAborted, match="ended after 34 of 35 live steps"):
+        train_loop(trainer2, TD3Params(), _state(trainer2), n_episodes=1)
 
 
 def test_lost_link_retries_then_names_the_tank(tmp_path):

@@ -11,9 +11,12 @@ code (``agents.trainer``) drives the tank as it drives the simulation.
 
 * ``reset`` starts a tow (``tank.start_episode``, which waits while the carriage
   returns) and steps the still part with zero rotation; its observation is the last
-  still interval's (Cd, Cl). The episode is the live part: ``(tow_s - still_s) *
-  control_hz`` actions (360 in the paper). After the last one, ``tank.end_episode``
-  sends the carriage back; the critic updates then run while it returns.
+  still interval's (Cd, Cl). The episode is the live part less a spare second:
+  ``(tow_s - still_s - spare_s) * control_hz`` actions (350 of the paper's 360). The
+  tank owns the clock, so a step that arrives after its tick loses that interval
+  (the last command runs on); the spare keeps such a tow at the trainer's fixed
+  length. After the last action ``tank.end_episode`` sends the carriage back; the
+  critic updates then run while it returns.
 * The callbacks never raise: an exception inside an ``io_callback`` kills the whole
   compiled run with an opaque ``INTERNAL`` error (measured with jax 0.10). They
   return a status with the result; a failed step marks ``info["failed"]``, the rest
@@ -159,13 +162,19 @@ class TankEnv:
         *,
         one_action: bool = False,
         on_step: Callable | None = None,
+        spare_s: float = 1.0,
     ):
         self.client = client
         self.facts = client.info()
         f = self.facts
         self.control_dt = 1.0 / float(f["control_hz"])
         live = (float(f["tow_s"]) - float(f["still_s"])) * float(f["control_hz"])
-        self.n_actions = int(round(live))
+        if not (math.isfinite(spare_s) and spare_s >= 0):
+            raise ValueError(f"spare_s must be finite and >= 0, got {spare_s!r}")
+        # A short test tow keeps at least half its live part.
+        spare = min(int(round(spare_s * float(f["control_hz"]))), int(live) // 2)
+        self.n_live = int(round(live))
+        self.n_actions = self.n_live - spare
         if self.n_actions < 1:
             raise ValueError(f"the tank's tow has no live part: {f}")
         self.one_action = one_action
@@ -380,8 +389,10 @@ class TankEnv:
             if out["done"] and not last:
                 status = self._fail(
                     TankAborted(
-                        f"the tow ended after {k + 1} of {self.n_actions} live steps "
-                        "(steps arrived late: check the link's latency)"
+                        f"the tow ended after {k + 1} of {self.n_actions} live steps: "
+                        f"more than the {self.n_live - self.n_actions} spare "
+                        "intervals were lost to steps arriving late (check the "
+                        "link's latency, or raise spare_s)"
                     ),
                     SHORT_TOW,
                 )
@@ -456,10 +467,11 @@ def make_tank_env(
     token: str | None = None,
     one_action: bool = False,
     on_step: Callable | None = None,
+    spare_s: float = 1.0,
     **client_options,
 ) -> TankEnv:
     """A :class:`TankEnv` for the protocol T tank at ``url``."""
     if not math.isfinite(client_options.get("timeout_s", 1.0)):
         raise ValueError("timeout_s must be finite")
     client = TankClient(url, token=token, **client_options)
-    return TankEnv(client, one_action=one_action, on_step=on_step)
+    return TankEnv(client, one_action=one_action, on_step=on_step, spare_s=spare_s)
