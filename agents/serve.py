@@ -483,8 +483,7 @@ class AgentServer:
     def _settle(self):
         """Wait for a training, then report its failure if it failed."""
         if self._worker is not None and self._worker.is_alive():
-            log.info("waiting for the training of episode %d to finish",
-                     self._episode + 1)
+            log.info("waiting for the running training to finish")
         self.wait()
         self._report_error()
 
