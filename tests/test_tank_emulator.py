@@ -1151,4 +1151,8 @@ def test_cfd_backend_tow():
         proxy.tank.start_episode()
         outs = [proxy.tank.step(-1.0, 1.0) for _ in range(10)]
         assert outs[-1]["done"] and sum(o["live"] for o in outs) == 5
-        assert all(math.isfinite(o["cd"]) and 0 < o["cd"] < 5 for o in outs)
+        assert all(math.isfinite(o["cd"]) and abs(o["cd"]) < 5 for o in outs)
+        # Held still, the paper preset's developed wake (Cd0 2.19); at the drag
+        # optimum its main-cylinder drag falls (toward the -1.58 of the static map).
+        assert outs[0]["cd"] == pytest.approx(2.19, abs=0.3)
+        assert outs[-1]["cd"] < outs[4]["cd"] - 0.3
