@@ -81,13 +81,16 @@ def optimise_static(
     start=(0.0, 0.0),
     iterations: int = 20,
     learning_rate: float = 0.5,
+    tol: float = 1e-4,
     on_step: Callable[[StaticStep], None] | None = None,
 ) -> list[StaticStep]:
     """Projected Adam on ``eps`` in ``[-eps_max, eps_max]^2`` from ``start``.
 
     Every iteration evaluates ``J`` and its gradient at the current point, records
-    it, steps, and projects back onto the box. A non-finite value or gradient stops
-    with an error naming the point (a blown-up rollout).
+    it, steps, and projects back onto the box; it stops early once the projected
+    step moves ``eps`` by less than ``tol`` (a corner optimum: the gradient points
+    out of the box). A non-finite value or gradient stops with an error naming the
+    point (a blown-up rollout).
     """
     if not (math.isfinite(eps_max) and eps_max > 0):
         raise ValueError(f"eps_max must be positive and finite, got {eps_max!r}")
@@ -112,5 +115,8 @@ def optimise_static(
         if on_step is not None:
             on_step(step)
         updates, opt_state = opt.update(jnp.asarray(grad, jnp.float32), opt_state)
-        eps = jnp.clip(optax.apply_updates(eps, updates), -eps_max, eps_max)
+        new = jnp.clip(optax.apply_updates(eps, updates), -eps_max, eps_max)
+        if float(jnp.max(jnp.abs(new - eps))) < tol:
+            break
+        eps = new
     return history

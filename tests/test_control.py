@@ -35,7 +35,7 @@ def test_objective_gradient_matches_finite_differences(objective):
 
 
 def test_projected_adam_descends_and_stays_in_the_box(objective):
-    steps = optimise_static(objective, 2.0, iterations=6, learning_rate=0.8)
+    steps = optimise_static(objective, 2.0, iterations=12, learning_rate=0.8)
     cds = [s.cd for s in steps]
     assert cds[-1] < cds[0] - 0.05
     eps = np.array([s.eps for s in steps])
@@ -43,6 +43,10 @@ def test_projected_adam_descends_and_stays_in_the_box(objective):
     # The drag optimum of this layout is the corner (-2, 2) within the box: reached
     # exactly thanks to the projection.
     np.testing.assert_allclose(eps[-1], [-2.0, 2.0], atol=1e-6)
+    # ... and there it stops: the projected step no longer moves the point, so the
+    # corner is evaluated once.
+    assert len(steps) < 12
+    assert np.sum(np.all(np.abs(np.abs(eps) - 2.0) < 1e-6, axis=1)) == 1
 
 
 def test_bad_input_is_refused(objective):
