@@ -358,7 +358,7 @@ def run_seed(exp: TankExperiment, k: int, run_dir: pathlib.Path, *, progress=Tru
             result.evaluation,
         )
         write_metrics(run_dir / "metrics.csv", h, result.episode)
-        _write_tows(run_dir, exp.base_env.tows)
+        _write_tows(run_dir, exp.base_env.tows[first_tow:])
         if progress:
             print(
                 f"seed {k}, episode {result.episode}: late Cd "
@@ -371,6 +371,7 @@ def run_seed(exp: TankExperiment, k: int, run_dir: pathlib.Path, *, progress=Tru
 
     _, eval_key = exp.keys(k)
     state, aborted = load(), 0
+    first_tow = len(exp.base_env.tows)  # the environment's record spans the seeds
     while True:
         try:
             return train_loop(
@@ -397,7 +398,7 @@ def run_seed(exp: TankExperiment, k: int, run_dir: pathlib.Path, *, progress=Tru
                     "retries": s.retries,
                 },
             )
-            _write_tows(run_dir, exp.base_env.tows)
+            _write_tows(run_dir, exp.base_env.tows[first_tow:])
             if aborted > s.retries:
                 raise
             print(
