@@ -188,7 +188,14 @@ def all_figures(run_dir, settings, times, ref=None, cd0=None):
     return [p for p in out if p is not None]
 
 
-def compare_runs(run_dirs, labels, ref=None, path=None, title=""):
+def compare_runs(
+    run_dirs,
+    labels,
+    ref=None,
+    path=None,
+    title="",
+    cd_label="Cd (true, t ≥ t_start + 5)",
+):
     """Learning curves of several runs (mean over seeds, +-1 std over seeds) on one
     figure: Cd and Cl over t >= t_start + 5 against episodes (the Kalman ablation)."""
     plt = _plt()
@@ -203,7 +210,7 @@ def compare_runs(run_dirs, labels, ref=None, path=None, title=""):
     if ref is not None:
         ax_cd.axhline(ref["cd0"], color="k", ls="--", lw=1, label="Cd0")
         ax_cd.axhline(ref["best"]["cd"], color="C3", ls="--", lw=1, label="Cd*")
-    ax_cd.set_ylabel("Cd (true, t ≥ t_start + 5)")
+    ax_cd.set_ylabel(cd_label)
     ax_cl.set_ylabel("Cl")
     ax_cl.set_xlabel("episode")
     ax_cd.legend(fontsize=8)

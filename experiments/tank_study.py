@@ -126,7 +126,8 @@ def main(argv=None) -> int:
         [labels[c] for c in ("I", "II", "III")],
         ref,
         args.out / "cases.png",
-        title=f"tank, {rows[0]['seeds']} seeds (measured Cd, t ≥ still + 5 s)",
+        title=f"tank, {rows[0]['seeds']} seeds",
+        cd_label="Cd (measured, t ≥ still + 5 s)",
     )
     (args.out / "study.json").write_text(json.dumps({"rows": rows}, indent=2))
     print(f"figure {fig}")
