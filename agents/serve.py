@@ -931,6 +931,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--capacity", type=int, default=1_000_000)
     p.add_argument("--verbose", action="store_true", help="log every step")
+    # The voltage mode's 0.5 rho U^2 D L: the published server divided by a 2 in
+    # cylinder of 20 in span (L/D = 10); the defaults are DESIGN.md's tank (L = 9 D).
+    for name, unit in (("rho", "kg/m^3"), ("speed", "m/s, the towing speed U"),
+                       ("diameter", "m, the main cylinder's D"),
+                       ("span", "m, the submerged length L")):
+        p.add_argument(f"--{name}", type=float, default=None,
+                       help=f"{unit}, for the voltage mode's coefficients")
     return p
 
 
@@ -958,6 +965,14 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
     )
 
 
+def facts_from_args(args):
+    """The rig's facts for the voltage mode: DESIGN.md's tank, with ``--rho``,
+    ``--speed``, ``--diameter`` and ``--span`` where given (ValueError if bad)."""
+    given = {"rho": args.rho, "U": args.speed, "D": args.diameter, "L": args.span}
+    facts = _tank_surrogate().TankFacts()
+    return facts.replace(**{k: v for k, v in given.items() if v is not None})
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -975,7 +990,7 @@ def main(argv: list[str] | None = None) -> None:
     log.setLevel(logging.INFO)
     log.propagate = False
     try:
-        agent = AgentServer(config)
+        agent = AgentServer(config, facts=facts_from_args(args))
     except ValueError as err:  # a bad calibration file, a bad option value
         parser.error(str(err))
     try:

@@ -174,6 +174,21 @@ def test_tare_is_subtracted(agent):
     np.testing.assert_allclose(agent._unfiltered[-1], [-0.4, 0.25], atol=1e-5)
 
 
+def test_rig_options_set_the_coefficients_scale(tmp_path):
+    # The published server divided by a 2 in x 20 in cylinder (L/D = 10): the same
+    # volts read as 9/10 of the coefficients of the default L = 9 D rig.
+    args = serve.build_parser().parse_args(["--span", str(20 * 0.0254)])
+    facts = serve.facts_from_args(args)
+    assert facts.L == pytest.approx(0.508) and facts.D == FACTS.D
+    a = AgentServer(ServeConfig(run_dir=str(tmp_path), filter="none", **TINY),
+                    calibration=CAL, facts=facts)
+    a.start_episode(volts_for(0.0, 0.0))
+    a.request_stochastic_action(volts_for(1.0, 0.5))
+    np.testing.assert_allclose(a._unfiltered[-1], [0.9, 0.45], rtol=1e-5)
+    with pytest.raises(ValueError):
+        serve.facts_from_args(serve.build_parser().parse_args(["--span", "-1"]))
+
+
 def test_voltage_payload_needs_calibration(tmp_path):
     a = make_agent(tmp_path)
     faults(a.start_episode, volts_for(1.0, 0.0), code=rpc.BAD_ARGUMENT,
