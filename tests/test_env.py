@@ -52,6 +52,13 @@ def test_api_shapes_and_dtypes(env):
     assert int(state.k) == 1
     assert info["eps"].shape == (2,)
     np.testing.assert_allclose(np.asarray(info["eps"]), [2.5, -2.5], rtol=1e-6)
+    # Each body's coefficients and the three bodies' total drag (issue 9).
+    assert info["cd_bodies"].shape == (3,) and info["cl_bodies"].shape == (3,)
+    assert float(info["cd_bodies"][0]) == float(info["cd"])
+    assert float(info["cl_bodies"][0]) == float(info["cl"])
+    np.testing.assert_allclose(
+        float(info["cd_total"]), float(np.sum(info["cd_bodies"])), rtol=1e-6
+    )
     assert env.action_space().shape == (2,)
     assert bool(env.observation_space().contains(obs))
 

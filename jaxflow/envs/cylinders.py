@@ -243,12 +243,15 @@ class CylinderEnv:
         def body(flow, _):
             flow, forces = self._flow_step(flow, rotation)
             f = forces.total if self.task.force == "total" else forces.pressure
-            return flow, f[0]
+            return flow, f
 
         flow, f = jax.lax.scan(
             body, state.flow, None, length=self.task.steps_per_action
         )
-        coeffs = 2.0 * jnp.mean(f, axis=0)  # (Cd, Cl) of the main cylinder
+        # (Cd, Cl) of every body, so a reader can see where the momentum goes;
+        # the agent observes the main cylinder's.
+        bodies = 2.0 * jnp.mean(f, axis=0)
+        coeffs = bodies[0]
         blew_up = ~jnp.all(jnp.isfinite(coeffs))
         # A blow-up ends the episode with a flag: no NaN reaches the agent.
         coeffs = jnp.where(blew_up, 0.0, coeffs)
@@ -259,6 +262,9 @@ class CylinderEnv:
         info = {
             "cd": coeffs[0],
             "cl": coeffs[1],
+            "cd_bodies": jnp.where(blew_up, 0.0, bodies[:, 0]),
+            "cl_bodies": jnp.where(blew_up, 0.0, bodies[:, 1]),
+            "cd_total": jnp.where(blew_up, 0.0, jnp.sum(bodies[:, 0])),
             "eps": eps,
             "n_clipped": n_clipped,
             "blew_up": blew_up,
