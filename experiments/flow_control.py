@@ -285,13 +285,30 @@ def compare_settings(stored: Settings, given: Settings) -> None:
 # -- building the experiment -----------------------------------------------------------
 
 
+def td3_params(s) -> TD3Params:  # noqa: F821 - imported lazily
+    """The traced TD3 hyperparameters of any settings with the TD3 fields (the
+    simulated flow's :class:`Settings`, the tank's ``TankSettings``)."""
+    import jax.numpy as jnp
+
+    from agents.td3 import TD3Params
+
+    return TD3Params(
+        **{
+            k: jnp.float32(getattr(s, k))
+            for k in (
+                "learning_rate", "gamma", "tau", "target_noise", "noise_clip",
+                "explore_std",
+            )
+        }
+    )
+
+
 class Experiment:
     """The environment, agent and trainer that :class:`Settings` describe."""
 
     def __init__(self, settings: Settings, *, progress: bool = True, cache=None):
-        import jax.numpy as jnp
 
-        from agents.td3 import TD3Config, TD3Params
+        from agents.td3 import TD3Config
         from agents.trainer import TrainConfig, make_trainer
         from jaxflow.envs.cylinders import make_cylinder_env, uncontrolled_mean_cd
         from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
@@ -330,14 +347,7 @@ class Experiment:
             batch_size=s.batch_size,
             capacity=max(capacity, s.batch_size),
         )
-        self.hp = TD3Params(
-            learning_rate=jnp.float32(s.learning_rate),
-            gamma=jnp.float32(s.gamma),
-            tau=jnp.float32(s.tau),
-            target_noise=jnp.float32(s.target_noise),
-            noise_clip=jnp.float32(s.noise_clip),
-            explore_std=jnp.float32(s.explore_std),
-        )
+        self.hp = td3_params(s)
         self.train_config = TrainConfig(
             horizon=n,
             n_seeds=s.seeds,

@@ -35,6 +35,7 @@ from experiments.flow_control import (
     environment_info,
     episode_stats,
     history_template,
+    td3_params,
     write_metrics,
     write_trace,
 )
@@ -190,9 +191,8 @@ class TankExperiment:
     trainer (compiled once) serves every seed."""
 
     def __init__(self, settings: TankSettings, *, token=None, on_step=None):
-        import jax.numpy as jnp
 
-        from agents.td3 import TD3Config, TD3Params
+        from agents.td3 import TD3Config
         from agents.trainer import TrainConfig, make_trainer
         from jaxflow.envs.tank import make_tank_env
         from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
@@ -232,14 +232,7 @@ class TankExperiment:
             batch_size=s.batch_size,
             capacity=max(min(10**6, s.episodes * n), s.batch_size),
         )
-        self.hp = TD3Params(
-            learning_rate=jnp.float32(s.learning_rate),
-            gamma=jnp.float32(s.gamma),
-            tau=jnp.float32(s.tau),
-            target_noise=jnp.float32(s.target_noise),
-            noise_clip=jnp.float32(s.noise_clip),
-            explore_std=jnp.float32(s.explore_std),
-        )
+        self.hp = td3_params(s)
         self.train_config = TrainConfig(
             horizon=n, n_seeds=1, n_updates=s.updates, log_keys=("cd", "cl", "eps")
         )

@@ -118,17 +118,8 @@ class TankFacts:
     def __post_init__(self):
         if self.protocol != "T1":
             raise ValueError(f"TankFacts.protocol must be 'T1', got {self.protocol!r}")
-        for name in (
-            "control_hz",
-            "daq_hz",
-            "eps_max",
-            "rho",
-            "U",
-            "D",
-            "L",
-            "d",
-            "tow_s",
-        ):
+        # Every number of tank.info but still_s, which may be 0 (checked below).
+        for name in (f for f in TANK_INFO_FIELDS[1:] if f != "still_s"):
             value = getattr(self, name)
             if not (_is_real(value) and math.isfinite(value) and value > 0):
                 raise ValueError(
