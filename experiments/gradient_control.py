@@ -1,21 +1,35 @@
-"""Gradient-based control beside RL: the static optimum found by the solver's gradient.
+"""Gradient-based control beside RL: the static optimum and a closed-loop policy found
+by the solver's gradient.
 
     python -m experiments.gradient_control static --preset paper
+    python -m experiments.gradient_control windows --preset paper
+    python -m experiments.gradient_control policy --preset paper --window 16 \
+        --td3 runs/drag-paper-s5
 
-Fan et al. (arXiv 2003.03419), Fig. 2 find the best constant rotation by a 13 x 13
-sweep of constant-rotation runs. Here the same objective, the main cylinder's mean Cd
-over ``--t-average`` D/U after ``--t-settle`` D/U from the developed wake (the static
-sweep's measurement), is descended by projected Adam on (eps1, eps2) in the box,
-with the gradient by reverse mode through the checkpointed rollout
+``static``: Fan et al. (arXiv 2003.03419), Fig. 2 find the best constant rotation by a
+13 x 13 sweep of constant-rotation runs. Here the same objective, the main cylinder's
+mean Cd over ``--t-average`` D/U after ``--t-settle`` D/U from the developed wake (the
+static sweep's measurement), is descended by projected Adam on (eps1, eps2) in the
+box, with the gradient by reverse mode through the checkpointed rollout
 (``jaxflow.control``). The run folder holds ``config.json``, ``metrics.csv`` (per
 iteration: eps, Cd, gradient, wall time), ``summary.json`` (the point, its Cd, the cost
 in solver-step equivalents against the sweep's) and ``gradient_static.png`` (the
 objective and eps per iteration, and the path drawn on the static Cd map when a sweep
-of the same flow exists: ``runs/sweep-<preset>`` or ``--reference``).
+of the same flow exists: ``runs/sweep-<preset>`` or ``--reference``). The cost of an
+iteration in solver-step equivalents is measured, not assumed: the wall time of one
+value-and-gradient evaluation over that of the forward rollout alone, times the
+rollout's steps.
 
-The cost of an iteration in solver-step equivalents is measured, not assumed: the
-wall time of one value-and-gradient evaluation over that of the forward rollout alone,
-times the rollout's steps.
+``policy``: TD3's actor (2 x 256, tanh) trained on the main job's task by truncated
+backpropagation through the environment over windows of ``--window`` actions
+(``agents.bptt``), a gradient step after every window; the run folder
+(``experiments.gradient_policy``) holds ``config.json``, ``windows.csv``,
+``metrics.csv``, ``traces/``, a checkpoint (``--resume``), ``summary.json`` (episodes
+and wall time to 95 % of the static reduction, against ``--td3 RUN_DIR``) and
+``gradient_policy.png``.
+
+``windows``: the norm of the window objective's gradient and the agreement between
+gradients from different start states, against the window length.
 """
 
 from __future__ import annotations
@@ -51,6 +65,35 @@ def build_parser():
     s.add_argument("--inner", type=int, default=16, help="steps per checkpoint")
     s.add_argument("--reference", type=pathlib.Path, default=None)
     s.add_argument("--run-dir", type=pathlib.Path, default=None)
+    for name, text in (("policy", "the closed-loop policy by truncated BPTT"),
+                       ("windows", "the gradient norm against the window length")):
+        q = sub.add_parser(name, help=text)
+        q.add_argument("--preset", choices=["paper", "published_code"],
+                       default="paper")
+        q.add_argument("--cells-per-d", type=int, default=None)
+        q.add_argument("--t-start", type=float, default=80.0)
+        q.add_argument("--t-end", type=float, default=130.0)
+        q.add_argument("--eps-max", type=float, default=5.0)
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--run-dir", type=pathlib.Path, default=None)
+        if name == "policy":
+            q.add_argument("--window", type=int, default=16,
+                           help="actions per gradient (k)")
+            q.add_argument("--episodes", type=int, default=6)
+            q.add_argument("--lr", type=float, default=1e-3,
+                           help="Adam step on the actor")
+            q.add_argument("--clip-norm", type=float, default=None)
+            q.add_argument("--td3", type=pathlib.Path, default=None,
+                           help="a main-job run folder to compare with")
+            q.add_argument("--reference", type=pathlib.Path, default=None)
+            q.add_argument("--resume", action="store_true",
+                           help="continue the run in --run-dir")
+        else:
+            q.add_argument("--windows", type=int, nargs="+",
+                           default=[1, 2, 4, 8, 16, 32, 64, 128])
+            q.add_argument("--starts", type=int, default=5)
+            q.add_argument("--spacing", type=int, default=40,
+                           help="actions between start states")
     return p
 
 
@@ -228,9 +271,67 @@ def run_static(args) -> dict:
     return summary
 
 
+def _policy_settings(args):
+    from experiments.gradient_policy import PolicySettings
+
+    return PolicySettings(
+        preset=args.preset, cells_per_d=args.cells_per_d, t_start=args.t_start,
+        t_end=args.t_end, eps_max=args.eps_max, seed=args.seed,
+        **({} if args.what == "windows" else dict(
+            window=args.window, learning_rate=args.lr, clip_norm=args.clip_norm,
+            episodes=args.episodes)),
+    )
+
+
+def run_policy_cli(args) -> dict:
+    from experiments.gradient_policy import run_policy
+
+    settings = _policy_settings(args)
+    run_dir = args.run_dir or pathlib.Path("runs") / (
+        f"gradient-policy-{settings.task().flow.name}-k{settings.window}")
+    summary = run_policy(settings, run_dir, td3_dir=args.td3,
+                         ref_path=args.reference, resume=args.resume)
+    first = summary["first_episode_at_95"]
+    print(f"gradient policy: final Cd {summary['final_cd_late']:.4f} at eps "
+          f"({summary['final_eps_late'][0]:+.2f}, {summary['final_eps_late'][1]:+.2f})"
+          f", first episode at 95 %: {first}, wall to it "
+          f"{summary['wall_s_to_95'] or float('nan'):.0f} s")
+    for s in summary.get("td3", {}).get("per_seed", []):
+        print(f"TD3 seed {s['seed']}: first episode at 95 %: "
+              f"{s['first_episode_at_95']}, wall to it "
+              f"{s['wall_s_to_95'] or float('nan'):.0f} s, final Cd "
+              f"{s['final_cd_late']:.4f}")
+    print(f"run folder {run_dir}")
+    return summary
+
+
+def run_windows_cli(args) -> list[dict]:
+    from experiments.gradient_policy import run_windows
+
+    settings = _policy_settings(args)
+    run_dir = args.run_dir or pathlib.Path("runs") / (
+        f"gradient-windows-{settings.task().flow.name}")
+    rows = run_windows(settings, run_dir, sorted(set(args.windows)),
+                       starts=args.starts, spacing=args.spacing)
+    print(f"run folder {run_dir}")
+    return rows
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.what != "static":
+        if args.what == "policy" and not (args.window >= 1 and args.episodes >= 1
+                                          and args.lr > 0):
+            parser.error("--window and --episodes must be >= 1 and --lr > 0")
+        if args.what == "windows" and not (min(args.windows) >= 1
+                                           and args.starts >= 1 and args.spacing >= 1):
+            parser.error("--windows, --starts and --spacing must be >= 1")
+        try:
+            (run_policy_cli if args.what == "policy" else run_windows_cli)(args)
+        except ValueError as e:
+            parser.error(str(e))
+        return 0
     if args.iterations < 1 or args.inner < 1 or not args.lr > 0:
         parser.error("--iterations and --inner must be >= 1 and --lr > 0")
     if not (args.t_settle >= 0 and args.t_average > 0 and args.eps_max > 0):
