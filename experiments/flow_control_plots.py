@@ -20,12 +20,9 @@ import numpy as np
 
 
 def _plt():
-    import matplotlib
+    from experiments.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def _table(run_dir: pathlib.Path):

@@ -110,10 +110,9 @@ def _sweep(folder: pathlib.Path, flow) -> tuple[dict, list[dict]] | None:
 
 
 def _figure(path, history, sweep, eps_max, title):
-    import matplotlib
+    from experiments.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     it = [h["iteration"] for h in history]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))

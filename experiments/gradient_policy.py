@@ -284,10 +284,9 @@ def summarise_policy(episodes: list[dict], ref: dict | None, td3_dir) -> dict:
 
 
 def policy_figure(path, episodes, windows, ref, td3_dir, settings):
-    import matplotlib
+    from experiments.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     ax = axes[0]
@@ -406,10 +405,9 @@ def run_windows(settings: PolicySettings, run_dir, windows, *, starts: int = 5,
 
 
 def windows_figure(path, rows, settings):
-    import matplotlib
+    from experiments.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     k = [r["window"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4))

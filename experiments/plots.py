@@ -3,16 +3,31 @@
 from __future__ import annotations
 
 import pathlib
+import sys
 
 import numpy as np
 
 
+def pyplot():
+    """``matplotlib.pyplot`` for figures written to files.
+
+    Selects the Agg backend (no screen needed) unless pyplot is imported already: a
+    caller that chose a backend first, such as a notebook with the inline backend,
+    keeps it, so its own figures still show after a call here. The figures made here
+    are saved and closed, so they never show on their own.
+    """
+    if "matplotlib.pyplot" not in sys.modules:
+        import matplotlib
+
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def plot_vorticity(state, config, path, limit: float = 5.0):
     """Vorticity of ``state`` with the bodies drawn in; saved to ``path``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from jaxflow.operators import vorticity
 

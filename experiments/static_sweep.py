@@ -234,10 +234,9 @@ def summarise(
 
 
 def plot(rows: list[dict], summary: dict, path: pathlib.Path, title: str):
-    import matplotlib
+    from experiments.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     table = {(r["eps1"], r["eps2"]): r for r in rows}
     keys = sorted(table)

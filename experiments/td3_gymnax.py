@@ -267,10 +267,9 @@ def _progress(total: int, start: int, disabled: bool):
 
 def plot_curves(results: dict, path: pathlib.Path) -> pathlib.Path:
     """Deterministic evaluation return per seed and its mean, against episodes."""
-    import matplotlib
+    from experiments.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     s = results["settings"]
     episodes = np.asarray(results["eval_episodes"])
