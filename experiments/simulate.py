@@ -192,7 +192,7 @@ def main(argv=None) -> dict:
         f"{'body':>10} {'Cd mean':>9} {'Cl mean':>9} {'Cl amp':>8} {'St':>7}"
         f"   ({args.force} force, t >= {args.average_from:g})"
     )
-    for name in names:
+    for name in shown:  # the bodies, then "all": their sum (several bodies)
         s = shown[name]
         print(
             f"{name:>10} {s['cd_mean']:9.4f} {s['cl_mean']:9.4f} "

@@ -78,7 +78,18 @@ def recirculation_length(u, grid, body) -> float:
 
 
 def summarise(cd, cl, dt: float, names) -> dict:
-    """Per body: mean Cd, mean Cl, Cl amplitude and Strouhal number of histories."""
+    """Per body: mean Cd, mean Cl, Cl amplitude and Strouhal number of histories.
+
+    With several bodies, ``"all"`` is the same for the sum of their coefficients (all
+    on the main cylinder's D): the force on the whole system, where the momentum that
+    the spinning cylinders put in shows up (a net thrust needs a momentum source).
+    """
+    if len(names) > 1:
+        if "all" in names:
+            raise ValueError("a body may not be named 'all' (the bodies' sum)")
+        cd = np.concatenate([cd, cd.sum(axis=1, keepdims=True)], axis=1)
+        cl = np.concatenate([cl, cl.sum(axis=1, keepdims=True)], axis=1)
+        names = [*names, "all"]
     out = {}
     for k, name in enumerate(names):
         out[name] = {
