@@ -85,3 +85,26 @@ def check_layout(bodies, length, height, width):
                     f"bodies {a.name!r} and {b.name!r} overlap: their surfaces are "
                     f"{gap:.4g} D apart (must be >= 0)"
                 )
+
+
+class BandOverlapWarning(UserWarning):
+    """Two bodies' smoothing bands overlap: the split of their forces is not checked."""
+
+
+def overlapping_bands(bodies, width):
+    """Pairs of bodies whose smoothing bands (half-width ``width`` D each) overlap:
+    ``[(name_a, name_b, gap in D)]`` with ``gap < 2 width``.
+
+    Where the bands overlap, a cell belongs to both masks and the penalisation's
+    reaction there is divided by mask share (``brinkman.make_penalisation``), so part of
+    one body's forcing is booked on the other. The sum of the two is checked by the
+    control-volume balance (``jaxflow.momentum``, VALIDATION.md: 0.002 in Cd); the split
+    is not, and no control volume fits between such bodies.
+    """
+    pairs = []
+    for i, a in enumerate(bodies):
+        for b in bodies[i + 1 :]:
+            gap = float(np.hypot(a.x - b.x, a.y - b.y) - a.r - b.r)
+            if gap < 2 * width:
+                pairs.append((a.name, b.name, gap))
+    return pairs

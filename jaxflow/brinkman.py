@@ -22,12 +22,19 @@ only the few thousand cells near the cylinders.
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from jaxflow.bodies import rotation_direction, smooth_step, smooth_step_slope
+from jaxflow.bodies import (
+    BandOverlapWarning,
+    overlapping_bands,
+    rotation_direction,
+    smooth_step,
+    smooth_step_slope,
+)
 from jaxflow.grid import Grid
 
 
@@ -72,6 +79,18 @@ def make_penalisation(grid: Grid, bodies, width: float, dt: float, eta, dtype):
     """
     if not bodies:
         return None
+    pairs = overlapping_bands(bodies, width)
+    if pairs:
+        names = ", ".join(f"{a}/{b} (gap {g / grid.h:.2f} cells)" for a, b, g in pairs)
+        warnings.warn(
+            f"the smoothing bands of {names} overlap (half-width {width / grid.h:g} "
+            "cell): their summed force closes the momentum balance, but its split "
+            "between them is booked by mask share and depends on the band; refine the "
+            "grid or narrow the band (FlowConfig.mask_width) before trusting per-body "
+            "forces (VALIDATION.md, issue 9)",
+            BandOverlapWarning,
+            stacklevel=2,
+        )
     lo_x = min(b.x - b.r for b in bodies) - width
     hi_x = max(b.x + b.r for b in bodies) + width
     lo_y = min(b.y - b.r for b in bodies) - width

@@ -214,3 +214,26 @@ def test_one_projection_scheme_agrees_with_heun():
         _, f = jax.jit(make_rollout(cfg, 100))(s, rot)
         out.append(2 * np.asarray(f.total[50:, 0, 0]).mean())
     assert out[1] == pytest.approx(out[0], rel=0.03)
+
+
+def test_overlapping_smoothing_bands_warn_and_name_the_pair():
+    """The paper preset's gap (0.025 D = 0.6 cells at 24 cells/D) is narrower than two
+    band half-widths (2 cells), so the main and control cylinders share cells; the
+    published code's gap (0.2 D = 4.8 cells) does not, nor does the paper gap with a
+    band of half a quarter cell."""
+    import warnings
+
+    from jaxflow.bodies import BandOverlapWarning, overlapping_bands
+    from jaxflow.config import published_code
+
+    with pytest.warns(BandOverlapWarning, match=r"main/control1 \(gap 0.60 cells\)"):
+        make_step(paper())
+    cfg = paper()
+    pairs = overlapping_bands(cfg.bodies, cfg.width)
+    assert [(a, b) for a, b, _ in pairs] == [("main", "control1"), ("main", "control2")]
+    np.testing.assert_allclose([g for *_, g in pairs], 0.025, rtol=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", BandOverlapWarning)
+        make_step(published_code())
+        make_step(paper(mask_width=0.25))
+    assert overlapping_bands(published_code().bodies, published_code().width) == []
