@@ -149,13 +149,30 @@ def _cut(f, box):
     return f[box.i0 : box.i1, box.j0 : box.j1]
 
 
-def penalise(pen: Penalisation, u, v, rotation):
+#: How the reaction in a cell shared by two masks is split between the bodies.
+FORCE_SPLITS = ("share", "own")
+
+
+def penalise(pen: Penalisation, u, v, rotation, split: str = "share"):
     """One implicit penalisation step toward the bodies' rigid rotation.
 
     ``rotation`` has one rate per body (surface speed / U). Returns the new ``(u, v)``
-    and
-    the momentum removed from the fluid per body, ``(n_bodies, 2)``, per unit cell area.
+    and the momentum removed from the fluid per body, ``(n_bodies, 2)``, per unit cell
+    area.
+
+    The step is ``du = beta (sum_k s_k u_k - u) = sum_k beta s_k (u_k - u)`` with
+    ``s_k`` body k's share of the mask, and the split of its reaction between the
+    bodies (they differ only where masks overlap; the sum is the same):
+
+    * ``"share"``: body k takes ``s_k`` of the whole cell's reaction, ``-s_k du``, so
+      in a shared cell it also takes ``s_k s_j beta (u_j - u)`` of body j's forcing (a
+      spinning control cylinder's push booked on the main cylinder at rest);
+    * ``"own"``: body k takes its own term, ``-beta s_k (u_k - u)``: the reaction of
+      the forcing toward its own velocity, as in a sum of per-body Brinkman terms
+      ``sum_k (chi_k / eta)(u_k - u)`` (Angot et al. 1999).
     """
+    if split not in FORCE_SPLITS:
+        raise ValueError(f"split must be one of {FORCE_SPLITS}, got {split!r}")
     if pen is None:
         return u, v, jnp.zeros((0, 2), u.dtype)
     rot = rotation.astype(u.dtype)
@@ -165,13 +182,25 @@ def penalise(pen: Penalisation, u, v, rotation):
     vc = _cut(v, pen.box_v)
     du = pen.beta_u * (ub - uc)
     dv = pen.beta_v * (vb - vc)
-    removed = jnp.stack(
-        [
-            -jnp.einsum("kij,ij->k", pen.share_u, du),
-            -jnp.einsum("kij,ij->k", pen.share_v, dv),
-        ],
-        axis=1,
-    )
+    if split == "share":
+        removed = jnp.stack(
+            [
+                -jnp.einsum("kij,ij->k", pen.share_u, du),
+                -jnp.einsum("kij,ij->k", pen.share_v, dv),
+            ],
+            axis=1,
+        )
+    else:
+        wu, wv = pen.beta_u * pen.share_u, pen.beta_v * pen.share_v
+        removed = jnp.stack(
+            [
+                jnp.einsum("kij,ij->k", wu, uc)
+                - rot * jnp.einsum("kij,kij->k", wu, pen.dir_u),
+                jnp.einsum("kij,ij->k", wv, vc)
+                - rot * jnp.einsum("kij,kij->k", wv, pen.dir_v),
+            ],
+            axis=1,
+        )
     u = u.at[pen.box_u.i0 : pen.box_u.i1, pen.box_u.j0 : pen.box_u.j1].add(du)
     v = v.at[pen.box_v.i0 : pen.box_v.i1, pen.box_v.j0 : pen.box_v.j1].add(dv)
     return u, v, removed

@@ -28,7 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxflow import advection as advection_schemes
-from jaxflow.brinkman import make_penalisation, penalise, pressure_force
+from jaxflow.brinkman import (
+    FORCE_SPLITS,
+    make_penalisation,
+    penalise,
+    pressure_force,
+)
 from jaxflow.config import FlowConfig
 from jaxflow.operators import (
     laplacian_u,
@@ -98,13 +103,21 @@ def make_rhs(config: FlowConfig, advection=None):
     return rhs
 
 
-def make_step(config: FlowConfig, *, advection=None, pressure_solver=None):
+def make_step(
+    config: FlowConfig, *, advection=None, pressure_solver=None, force_split="share"
+):
     """Build ``step(state, rotation) -> (state, forces)`` for ``config``.
 
     Keyword arguments swap the numerics: ``advection(u, v, h) -> (cu, cv)`` (default
     QUICK with a TVD bound) and ``pressure_solver(nx, ny, h, dtype) -> solve`` (default
-    the fast Neumann DCT solve).
+    the fast Neumann DCT solve). ``force_split`` says how ``Forces.total`` divides the
+    reaction where two bodies' masks overlap (``brinkman.penalise``); the flow is the
+    same either way.
     """
+    if force_split not in FORCE_SPLITS:
+        raise ValueError(
+            f"force_split must be one of {FORCE_SPLITS}, got {force_split!r}"
+        )
     dtype = _dtype(config)
     grid = config.grid
     h, dt = config.h, config.dt
@@ -115,7 +128,7 @@ def make_step(config: FlowConfig, *, advection=None, pressure_solver=None):
 
     def stage(u, v, rotation, projected=True):
         u = _fix_boundaries(u, config.u_in)
-        u, v, removed = penalise(pen, u, v, rotation)
+        u, v, removed = penalise(pen, u, v, rotation, force_split)
         if not projected:
             return u, v, None, removed
         u, v, phi = project(u, v, h, solve)
