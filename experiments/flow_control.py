@@ -446,6 +446,15 @@ def write_metrics(path: pathlib.Path, history: dict, done: int) -> None:
     _atomic_text(path, buf.getvalue())
 
 
+def write_rows(path: pathlib.Path, rows: list[dict]) -> None:
+    """A CSV of dict rows (the first row's keys as the header), written atomically."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    _atomic_text(path, buf.getvalue())
+
+
 def read_metrics(path: pathlib.Path) -> list[dict]:
     with open(path) as f:
         return [
@@ -483,8 +492,16 @@ def write_trace(directory: pathlib.Path, episode: int, times, logs, evaluation=N
 def find_reference(settings: Settings, path=None) -> dict | None:
     """The static sweep's summary (Cd0, Cd*, eta curve) for the same flow, if any:
     ``path`` (a sweep folder or its summary.json), else ``runs/sweep-<preset>``."""
+    return sweep_reference(settings.flow_config(), path)
+
+
+def sweep_reference(flow, path=None) -> dict | None:
+    """:func:`find_reference` for a ``FlowConfig``: the summary of the sweep in
+    ``path`` (or ``runs/sweep-<flow.name>``) if it ran the same flow; a ``path`` given
+    that holds no summary or another flow is an error, the default folder is not.
+    The summary comes back with its ``folder``."""
     if path is None:
-        folder = pathlib.Path("runs") / f"sweep-{settings.flow_config().name}"
+        folder = pathlib.Path("runs") / f"sweep-{flow.name}"
     else:
         folder = pathlib.Path(path)
         if folder.name == "summary.json":
@@ -495,15 +512,15 @@ def find_reference(settings: Settings, path=None) -> dict | None:
             raise SettingsError(f"--reference {path}: no summary.json there")
         return None
     if config.is_file():
-        flow = json.loads(config.read_text()).get("flow")
-        mine = json.loads(json.dumps(settings.flow_config().to_dict()))
-        if flow is not None and flow != mine:
+        stored = json.loads(config.read_text()).get("flow")
+        mine = json.loads(json.dumps(flow.to_dict()))
+        if stored is not None and stored != mine:
             if path is not None:
                 raise SettingsError(
                     f"--reference {path}: the sweep's flow differs from this run's"
                 )
             return None
-    return json.loads(summary.read_text())
+    return {**json.loads(summary.read_text()), "folder": str(folder)}
 
 
 # -- the run ---------------------------------------------------------------------------

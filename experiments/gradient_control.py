@@ -35,8 +35,6 @@ gradients from different start states, against the window length.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import pathlib
 import sys
@@ -97,16 +95,18 @@ def build_parser():
     return p
 
 
-def _sweep(folder: pathlib.Path, flow) -> tuple[dict, list[dict]] | None:
-    summary, table = folder / "summary.json", folder / "table.csv"
-    if not (summary.is_file() and table.is_file()):
+def _sweep(flow, path=None) -> tuple[dict, list[dict]] | None:
+    """The static sweep of the same flow (``flow_control.sweep_reference``): its
+    summary and config, and its table."""
+    from experiments.flow_control import sweep_reference
+    from experiments.static_sweep import read_table
+
+    summary = sweep_reference(flow, path)
+    if summary is None:
         return None
+    folder = pathlib.Path(summary["folder"])
     config = json.loads((folder / "config.json").read_text())
-    if config.get("flow") != json.loads(json.dumps(flow.to_dict())):
-        return None
-    with open(table) as f:
-        rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
-    return {**json.loads(summary.read_text()), **config}, rows
+    return {**config, **summary}, read_table(folder / "table.csv")
 
 
 def _figure(path, history, sweep, eps_max, title):
@@ -152,6 +152,7 @@ def run_static(args) -> dict:
     import jax.numpy as jnp
 
     from agents.checkpoint import atomic_write
+    from experiments.flow_control import write_rows
     from jaxflow.config import PRESETS
     from jaxflow.control import mean_drag_objective, optimise_static
     from jaxflow.solver import make_rollout
@@ -162,6 +163,7 @@ def run_static(args) -> dict:
     run_dir = args.run_dir or pathlib.Path("runs") / f"gradient-static-{flow.name}"
     if (run_dir / "summary.json").exists():
         raise SystemExit(f"{run_dir} already holds a run; choose another --run-dir")
+    sweep = _sweep(flow, args.reference)  # before the work: a bad --reference fails
     run_dir.mkdir(parents=True, exist_ok=True)
     n_settle = int(round(args.t_settle / flow.dt))
     n_average = int(round(args.t_average / flow.dt))
@@ -191,11 +193,7 @@ def run_static(args) -> dict:
                 "wall_s": step.wall_s,
             }
         )
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=list(records[0]))
-        w.writeheader()
-        w.writerows(records)
-        atomic_write(run_dir / "metrics.csv", buf.getvalue().encode())
+        write_rows(run_dir / "metrics.csv", records)
         print(
             f"iteration {step.iteration}: eps ({step.eps[0]:+.3f}, "
             f"{step.eps[1]:+.3f}), Cd {step.cd:.4f}, grad ({step.grad[0]:+.3f}, "
@@ -234,15 +232,13 @@ def run_static(args) -> dict:
         "solver_step_equivalents": per_iteration * len(records),
         "forward_wall_s": t_forward,
     }
-    folder = args.reference or pathlib.Path("runs") / f"sweep-{flow.name}"
-    sweep = _sweep(pathlib.Path(folder), flow)
     if sweep is not None:
         ref, rows = sweep
         steps_per_point = int(round(ref["t_settle"] / flow.dt)) + int(
             round(ref["t_average"] / flow.dt)
         )
         summary["sweep"] = {
-            "folder": str(folder),
+            "folder": ref["folder"],
             "best": ref["best"],
             "points": len(rows),
             "solver_steps": len(rows) * steps_per_point,
@@ -337,7 +333,10 @@ def main(argv=None) -> int:
         parser.error("--t-settle must be >= 0, --t-average and --eps-max > 0")
     if any(abs(x) > args.eps_max for x in args.start):
         parser.error(f"--start must lie in [-{args.eps_max}, {args.eps_max}]^2")
-    run_static(args)
+    try:
+        run_static(args)
+    except ValueError as e:  # a --reference without a sweep of this flow
+        parser.error(str(e))
     return 0
 
 

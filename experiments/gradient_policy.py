@@ -11,9 +11,7 @@ measures the gradient's norm and agreement against the window length.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import math
 import pathlib
@@ -21,7 +19,7 @@ import time
 
 import numpy as np
 
-from experiments.flow_control import read_metrics
+from experiments.flow_control import read_metrics, sweep_reference, write_rows
 
 #: Mean drag is measured over t >= t_start + LATE (the main job's criterion), or over
 #: the second half of an episode shorter than 2 LATE.
@@ -67,16 +65,6 @@ class PolicySettings:
         return dataclasses.asdict(self)
 
 
-def _csv(path: pathlib.Path, rows: list[dict]) -> None:
-    from agents.checkpoint import atomic_write
-
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
-    w.writeheader()
-    w.writerows(rows)
-    atomic_write(path, buf.getvalue().encode())
-
-
 def _numbers(row: dict) -> dict:
     return {k: int(v) if k in ("episode", "window") else float(v)
             for k, v in row.items()}
@@ -101,23 +89,14 @@ def first_at(values, threshold: float) -> int | None:
 
 
 def reference(flow, path=None) -> dict | None:
-    """The static sweep of the same flow (``runs/sweep-<name>`` or ``path``): Cd0, Cd*
-    and the 95 % threshold ``Cd0 - 0.95 (Cd0 - Cd*)``; None if there is none."""
-    folder = pathlib.Path(path) if path else pathlib.Path("runs") / f"sweep-{flow.name}"
-    summary, config = folder / "summary.json", folder / "config.json"
-    if not summary.is_file():
-        if path is not None:
-            raise ValueError(f"--reference {path}: no summary.json there")
+    """The static sweep of the same flow (``runs/sweep-<name>`` or ``path``,
+    ``flow_control.sweep_reference``): Cd0, Cd* and the 95 % threshold
+    ``Cd0 - 0.95 (Cd0 - Cd*)``; None if there is none."""
+    s = sweep_reference(flow, path)
+    if s is None:
         return None
-    if config.is_file():
-        stored = json.loads(config.read_text()).get("flow")
-        if stored is not None and stored != json.loads(json.dumps(flow.to_dict())):
-            if path is not None:
-                raise ValueError(f"--reference {path}: the sweep's flow differs")
-            return None
-    s = json.loads(summary.read_text())
     cd0, best = s["cd0"], s["best"]["cd"]
-    return {"folder": str(folder), "cd0": cd0, "cd_best": best,
+    return {"folder": s["folder"], "cd0": cd0, "cd_best": best,
             "eps_best": [s["best"]["eps1"], s["best"]["eps2"]],
             "threshold_95": cd0 - 0.95 * (cd0 - best)}
 
@@ -218,7 +197,7 @@ def run_policy(settings: PolicySettings, run_dir, *, td3_dir=None, ref_path=None
             "eps1_mean": float(r.logs["eps"][:, 0].mean()),
             "eps2_mean": float(r.logs["eps"][:, 1].mean()), "wall_s": r.wall_s,
         })
-        _csv(run_dir / "windows.csv", windows)
+        write_rows(run_dir / "windows.csv", windows)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(ep=r.episode, cd=f"{windows[-1]['cd_mean']:+.3f}",
@@ -247,7 +226,7 @@ def run_policy(settings: PolicySettings, run_dir, *, td3_dir=None, ref_path=None
             "grad_norm_median": float(np.median([r.grad_norm for r in results])),
             "wall_s": wall,
         })
-        _csv(run_dir / "metrics.csv", episodes)
+        write_rows(run_dir / "metrics.csv", episodes)
         checkpoint.save(run_dir, state._asdict(), {"episode": state.episode})
     if bar is not None:
         bar.close()
@@ -384,7 +363,7 @@ def run_windows(settings: PolicySettings, run_dir, windows, *, starts: int = 5,
         row = window_gradients(bptt_for, actor, points, [k], key, keep=grads)[0]
         row["window_t"] = k * task.action_dt
         rows.append(row)
-        _csv(run_dir / "windows_study.csv", rows)
+        write_rows(run_dir / "windows_study.csv", rows)
         if progress:
             print(f"k = {k:4d} ({k * task.action_dt:5.2f} D/U): gradient norm median "
                   f"{row['norm_median']:.3g} [{row['norm_min']:.3g}, "
@@ -395,7 +374,7 @@ def run_windows(settings: PolicySettings, run_dir, windows, *, starts: int = 5,
     longest = grads[max(windows)]
     for row in rows:
         row["cosine_to_longest"] = cosine_to(grads[row["window"]], longest)
-    _csv(run_dir / "windows_study.csv", rows)
+    write_rows(run_dir / "windows_study.csv", rows)
     np.savez(run_dir / "gradients.npz", **{f"k{k}": g for k, g in grads.items()})
     atomic_write(run_dir / "summary.json", json.dumps({
         "settings": settings.to_dict(), "starts": starts, "spacing": spacing,

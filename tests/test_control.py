@@ -78,3 +78,9 @@ def test_gradient_control_cli_writes_its_run_folder(tmp_path, monkeypatch):
     with pytest.raises(SystemExit) as err:
         gradient_control.main(["static", "--start", "9", "0"])
     assert err.value.code == 2
+    # A --reference that holds no sweep is refused before any solver work.
+    with pytest.raises(SystemExit) as err:
+        gradient_control.main(["static", "--reference", str(tmp_path / "none"),
+                               "--run-dir", str(tmp_path / "other")])
+    assert err.value.code == 2
+    assert not (tmp_path / "other").exists()
