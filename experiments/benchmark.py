@@ -164,11 +164,25 @@ def bench_solver(args) -> dict:
         f"solver, paper grid {grid.nx} x {grid.ny}, float32; bare rFFT Poisson "
         f"solve {bare * 1e3:.3f} ms"
     )
-    for label, projections in (("heun (default)", 2), ("heun, lagged pressure", 1)):
-        m = time_solver(cfg.replace(projections=projections), args.steps, args.repeats)
+    # The default body treatment first, then the zeroth-order blend it replaced, each
+    # with Lily-Pad's two projections and with the lagged pressure.
+    other = "brinkman" if cfg.immersion == "bdim" else "bdim"
+    schemes = [
+        (f"heun, {cfg.immersion} (default)", 2, cfg.immersion),
+        (f"heun, {cfg.immersion}, lagged pressure", 1, cfg.immersion),
+        (f"heun, {other}", 2, other),
+        (f"heun, {other}, lagged pressure", 1, other),
+    ]
+    for label, projections, immersion in schemes:
+        m = time_solver(
+            cfg.replace(projections=projections, immersion=immersion),
+            args.steps,
+            args.repeats,
+        )
         single, per_env = m["step_s"], m["batch4_per_env_s"]
         r = {
             "projections": projections,
+            "immersion": immersion,
             "compile_s": m["compile_s"],
             "step_ms": single * 1e3,
             "steps_per_s": 1.0 / single,
@@ -183,7 +197,7 @@ def bench_solver(args) -> dict:
             "compile_s <= 30": r["compile_s"] <= 30,
         }
         result["schemes"][label] = r
-        print(f"  {label}: projections per step = {projections}")
+        print(f"  {label}: projections per step = {projections}, {immersion}")
         print(f"    compile               {r['compile_s']:8.2f} s")
         print(
             f"    one flow              {r['step_ms']:8.3f} ms/step "

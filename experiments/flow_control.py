@@ -54,6 +54,17 @@ class SettingsError(ValueError):
     """A setting is out of range; the message names it and the allowed values."""
 
 
+def add_immersion_argument(parser) -> None:
+    """``--immersion bdim|brinkman`` (default None: the FlowConfig default, bdim)."""
+    parser.add_argument(
+        "--immersion",
+        choices=["bdim", "brinkman"],
+        default=None,
+        help="body treatment (default bdim; brinkman: the first-order one used "
+        "before issue 9)",
+    )
+
+
 def _positive_int(name, value, minimum=1):
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
         raise SettingsError(f"{name} must be an integer >= {minimum}, got {value!r}")

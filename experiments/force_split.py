@@ -26,6 +26,8 @@ import json
 import pathlib
 import sys
 
+from experiments.flow_control import add_immersion_argument
+
 
 def build_parser():
     p = argparse.ArgumentParser(
@@ -43,6 +45,7 @@ def build_parser():
     p.add_argument("--domain", type=float, nargs=2, default=[8.0, 4.0],
                    metavar=("L", "H"))
     p.add_argument("--json", type=pathlib.Path, default=None)
+    add_immersion_argument(p)
     return p
 
 
@@ -64,6 +67,8 @@ def run(args) -> list[dict]:
         bodies = three_cylinders(args.gap, x0=0.3125 * length, height=height)
         base = dict(bodies=bodies, cells_per_d=n, length=length, height=height,
                     re=args.re, max_rotation=abs(args.eps), u_in=args.u_in)
+        if args.immersion is not None:
+            base["immersion"] = args.immersion
         dt = 0.9 * FlowConfig(dt=1e-6, **base).max_stable_dt
         cfg = FlowConfig(dt=dt, **base)
         steps = int(round(args.t_end / dt))

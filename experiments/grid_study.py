@@ -22,6 +22,8 @@ import pathlib
 import sys
 import time
 
+from experiments.flow_control import add_immersion_argument
+
 
 def build_parser():
     p = argparse.ArgumentParser(prog="python -m experiments.grid_study",
@@ -34,6 +36,7 @@ def build_parser():
     p.add_argument("--t-start", type=float, default=80.0)
     p.add_argument("--t-settle", type=float, default=5.0)
     p.add_argument("--t-average", type=float, default=10.0)
+    add_immersion_argument(p)
     p.add_argument("--out", type=pathlib.Path, required=True)
     return p
 
@@ -60,6 +63,34 @@ def measure(config, wake, eps, n_settle, n_average):
     return out
 
 
+def convergence(rows) -> list[dict]:
+    """Per (body treatment, band width, eps) with three or more resolutions: each
+    body's Cd by resolution, the observed order of the three finest and Richardson's
+    estimate from it (None where they do not converge monotonically, which is then
+    the finding: no extrapolation is defensible; ``jaxflow.diagnostics``)."""
+    from jaxflow.diagnostics import observed_order, richardson
+
+    groups = {}
+    for r in rows:
+        key = (r.get("immersion", "brinkman"), r["mask_width"], r["eps"])
+        groups.setdefault(key, []).append(r)
+    out = []
+    for (immersion, w, eps), rs in sorted(groups.items()):
+        rs = sorted(rs, key=lambda r: r["cells_per_d"])
+        if len(rs) < 3:
+            continue
+        fine = rs[-3:]
+        h = [1.0 / r["cells_per_d"] for r in fine]
+        for body in rs[0]["cd"]:
+            f = [r["cd"][body] for r in fine]
+            p = observed_order(h, f)
+            out.append({"immersion": immersion, "mask_width": w, "eps": eps,
+                        "body": body, "cells": [r["cells_per_d"] for r in rs],
+                        "cd": [r["cd"][body] for r in rs], "order": p,
+                        "extrapolated": richardson(h, f, p) if p == p else None})
+    return out
+
+
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -83,17 +114,22 @@ def main(argv=None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "grid_study.json"
     table = json.loads(path.read_text()) if path.exists() else {"rows": []}
-    done = {(r["cells_per_d"], r["mask_width"], r["eps"]) for r in table["rows"]}
+    # Rows from before issue 9's body treatment carry no "immersion": they are
+    # brinkman's.
+    done = {(r["cells_per_d"], r["mask_width"], r["eps"],
+             r.get("immersion", "brinkman")) for r in table["rows"]}
+    extra = {} if args.immersion is None else {"immersion": args.immersion}
     for n in cells:
         for w in widths:
             dt = 0.0075 * 24 / n
             try:
-                cfg = PRESETS[args.preset](cells_per_d=n, dt=dt, mask_width=w)
+                cfg = PRESETS[args.preset](cells_per_d=n, dt=dt, mask_width=w,
+                                           **extra)
             except ValueError as e:
                 parser.error(str(e))
             wake = None
             for eps in rates:
-                if (n, w, eps) in done:
+                if (n, w, eps, cfg.immersion) in done:
                     continue
                 t0 = time.perf_counter()
                 if wake is None:
@@ -102,6 +138,7 @@ def main(argv=None) -> dict:
                             round(args.t_average / dt))
                 t, p = m["total"], m["pressure"]
                 row = {"cells_per_d": n, "mask_width": w, "eps": eps, "dt": dt,
+                       "immersion": cfg.immersion,
                        "cd": {b: t[b]["cd_mean"] for b in t},
                        "cd_pressure": {b: p[b]["cd_mean"] for b in p},
                        "main_cl_mean": t["main"]["cl_mean"],
@@ -112,13 +149,24 @@ def main(argv=None) -> dict:
                 table["preset"] = args.preset
                 atomic_write(path, json.dumps(table, indent=2).encode())
                 cd, cdp = row["cd"], row["cd_pressure"]
-                print(f"{args.preset} {n} cells/D, band {w:g} cell, eps {eps:g}: main "
+                print(f"{args.preset} {cfg.immersion} {n} cells/D, band {w:g} cell, "
+                      f"eps {eps:g}: main "
                       f"Cd {cd['main']:+.4f} (p {cdp['main']:+.4f}), controls "
                       f"{cd['control1']:+.4f} {cd['control2']:+.4f}, sum "
                       f"{cd['all']:+.4f}; "
                       f"main Cl {row['main_cl_mean']:+.3f} amp "
                       f"{row['main_cl_amplitude']:.3f} St {row['main_strouhal']:.3f} "
                       f"({row['wall_s']:.0f} s)", flush=True)
+    table["convergence"] = convergence(table["rows"])
+    atomic_write(path, json.dumps(table, indent=2).encode())
+    for c in table["convergence"]:
+        cds = ", ".join(
+            f"{n}: {v:+.4f}" for n, v in zip(c["cells"], c["cd"], strict=True))
+        ext = c["extrapolated"]
+        print(f"{c['immersion']} band {c['mask_width']:g} eps {c['eps']:g} "
+              f"{c['body']:>8}: {cds}; order "
+              + ("n/a (not monotone)" if ext is None
+                 else f"{c['order']:.2f}, Richardson {ext:+.4f}"))
     return table
 
 

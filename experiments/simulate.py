@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 
+from experiments.flow_control import add_immersion_argument
+
 
 def parse_domain(text: str) -> tuple[float, float]:
     try:
@@ -73,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         help="pressure solves per step (2: Lily-Pad's Heun)",
     )
+    add_immersion_argument(p)
     p.add_argument(
         "--force",
         choices=["total", "pressure"],
@@ -105,6 +108,8 @@ def make_config(args):
         changes["dt"] = args.dt
     changes["dtype"] = args.dtype
     changes["projections"] = args.projections
+    if args.immersion is not None:
+        changes["immersion"] = args.immersion
     rates = [args.main_rotation] + ([] if args.single else [args.eps1, args.eps2])
     changes["max_rotation"] = max(abs(r) for r in rates)
     base = (paper if args.preset == "paper" else published_code)(**changes)

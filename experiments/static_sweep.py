@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from experiments.flow_control import add_immersion_argument
 from jaxflow.envs.cylinders import skin_friction_coefficient
 
 COLUMNS = [
@@ -67,6 +68,7 @@ def build_parser():
         default=None,
         help="pressure solves per step (default: the FlowConfig default)",
     )
+    add_immersion_argument(p)
     p.add_argument("--out", type=pathlib.Path, default=None)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-plot", action="store_true")
@@ -87,6 +89,8 @@ def sweep_config(args):
         changes["re"] = args.re
     if args.projections is not None:
         changes["projections"] = args.projections
+    if args.immersion is not None:
+        changes["immersion"] = args.immersion
     return (paper if args.preset == "paper" else published_code)(**changes)
 
 
@@ -101,7 +105,8 @@ def same_sweep(stored: dict, current: dict) -> bool:
     """Whether a run folder's ``config.json`` describes the sweep about to run.
 
     Flow-config fields added since the folder was written compare at their defaults, so
-    a newer version of the code can still resume an older sweep.
+    a newer version of the code can still resume an older sweep, unless the numerics'
+    scheme version (``jaxflow.wake.SCHEME_VERSION``) differs.
     """
     import dataclasses
 
@@ -115,7 +120,19 @@ def same_sweep(stored: dict, current: dict) -> bool:
     a, b = json.loads(json.dumps(stored)), json.loads(json.dumps(current))
     for m in (a, b):
         m["flow"] = {**json.loads(json.dumps(defaults)), **m.get("flow", {})}
+        # A folder from before the wake cache's scheme version was recorded is scheme
+        # 1: its rows came from other numerics, whatever its flow fields say.
+        m.setdefault("scheme", 1)
     return a == b
+
+
+def columns(config) -> list[str]:
+    """The table's columns: the main cylinder's statistics, then (several bodies) each
+    other body's mean Cd and the bodies' summed mean Cd and Cl (issue 9: where the
+    momentum goes)."""
+    if len(config.bodies) < 2:
+        return list(COLUMNS)
+    return COLUMNS + [f"cd_{b.name}" for b in config.bodies[1:]] + ["cd_all", "cl_all"]
 
 
 def read_table(path: pathlib.Path) -> list[dict]:
@@ -125,14 +142,14 @@ def read_table(path: pathlib.Path) -> list[dict]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def append_rows(path: pathlib.Path, rows: list[dict]):
+def append_rows(path: pathlib.Path, rows: list[dict], fields=COLUMNS):
     new = not path.exists()
     with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w = csv.DictWriter(f, fieldnames=fields)
         if new:
             w.writeheader()
         for row in rows:
-            w.writerow({k: f"{row[k]:.8g}" for k in COLUMNS})
+            w.writerow({k: f"{row[k]:.8g}" for k in fields})
         f.flush()
         os.fsync(f.fileno())
 
@@ -162,6 +179,7 @@ def make_batch_runner(config, n_settle: int, n_average: int, chunk: int):
         states = jax.tree.map(lambda x: jnp.stack([x] * b), wake)
         rot = jnp.asarray(rotations, wake.u.dtype)
         sums = np.zeros((b, 6))  # cd, cd^2, cl, cl^2, cd pressure, cl pressure
+        per_body = np.zeros((b, len(config.bodies), 2))  # (cd, cl) of each body
         done = 0
         while done < total:
             n = min(chunk, total - done)
@@ -180,11 +198,13 @@ def make_batch_runner(config, n_settle: int, n_average: int, chunk: int):
                 sums[:, 3] += (cl**2).sum(1)
                 sums[:, 4] += 2 * f.pressure[:, keep, 0, 0].sum(1)
                 sums[:, 5] += 2 * f.pressure[:, keep, 0, 1].sum(1)
+                per_body += 2 * f.total[:, keep].sum(1)
             done += n
             if on_progress:
                 on_progress(n)
         m = sums / n_average
-        return {
+        mb = per_body / n_average
+        stats = {
             "cd_mean": m[:, 0],
             "cd_std": np.sqrt(np.maximum(m[:, 1] - m[:, 0] ** 2, 0)),
             "cl_mean": m[:, 2],
@@ -192,6 +212,12 @@ def make_batch_runner(config, n_settle: int, n_average: int, chunk: int):
             "cdp_mean": m[:, 4],
             "clp_mean": m[:, 5],
         }
+        if len(config.bodies) > 1:
+            for k, body in enumerate(config.bodies[1:], start=1):
+                stats[f"cd_{body.name}"] = mb[:, k, 0]
+            stats["cd_all"] = mb[..., 0].sum(1)
+            stats["cl_all"] = mb[..., 1].sum(1)
+        return stats
 
     return run
 
@@ -221,6 +247,8 @@ def summarise(
             "eps2": float(e2[best]),
             "cd": float(cd[best]),
             "cl": float(rows[best]["cl_mean"]),
+            # the bodies' summed drag there (None for one body or an old table)
+            "cd_all": rows[best].get("cd_all"),
         },
         "negative_drag_points": int((cd < 0).sum()),
         "eta_curve": {
@@ -295,7 +323,10 @@ def main(argv=None) -> dict:
 
     out = args.out or pathlib.Path("runs") / f"sweep-{config.name}"
     out.mkdir(parents=True, exist_ok=True)
+    from jaxflow.wake import SCHEME_VERSION
+
     meta = {
+        "scheme": SCHEME_VERSION,
         "flow": config.to_dict(),
         "n": args.n,
         "eps_max": args.eps_max,
@@ -307,8 +338,8 @@ def main(argv=None) -> dict:
     if meta_path.exists():
         if not same_sweep(json.loads(meta_path.read_text()), meta):
             raise SystemExit(
-                f"error: {out} holds a sweep with another configuration; "
-                "choose another --out"
+                f"error: {out} holds a sweep with another configuration or from "
+                "older numerics; choose another --out"
             )
     else:
         meta_path.write_text(json.dumps(meta, indent=2))
@@ -349,7 +380,7 @@ def main(argv=None) -> dict:
                 }
                 for i, e in enumerate(eps)
             ]
-            append_rows(table_path, new)
+            append_rows(table_path, new, columns(config))
             rows.extend(new)
         bar.close()
     wall = time.perf_counter() - start
@@ -367,6 +398,8 @@ def main(argv=None) -> dict:
     if not args.no_plot:
         plot(rows, summary, out / "sweep.png", config.name)
     b = summary["best"]
+    if b["cd_all"] is not None:
+        print(f"at the best point the bodies' summed Cd is {b['cd_all']:.4f}")
     print(
         f"Cd0 = {summary['cd0']:.4f}; best static point Cd* = {b['cd']:.4f} at "
         f"eps1 = {b['eps1']:g}, eps2 = {b['eps2']:g} (Cl {b['cl']:.3f}); "

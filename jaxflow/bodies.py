@@ -46,6 +46,22 @@ def smooth_step(s, width):
     return 0.5 - 0.5 * s - np.sin(np.pi * s) / (2 * np.pi)
 
 
+def first_moment(s, width):
+    """First moment of the smoothing kernel over the fluid side, ``mu_1`` (length, D).
+
+    Boundary data immersion's first-order correction (Maertens & Weymouth 2015, eq.
+    14): with the kernel ``K(x) = (1 + cos(pi x / w)) / (2 w)`` on ``|x| < w`` and
+    ``s`` the signed distance (positive in the fluid), ``mu_1(s) = int_{-s}^{w} x K(x)
+    dx = w [(1 - z^2)/4 - (z sin(pi z) + (1 + cos(pi z)) / pi) / (2 pi)]``, ``z = s /
+    w``. It is zero outside the band and ``w (1/4 - 1/pi^2)`` on the surface.
+    """
+    z = np.clip(s / width, -1.0, 1.0)
+    return width * (
+        0.25 * (1 - z**2)
+        - 0.5 * (z * np.sin(np.pi * z) + (1 + np.cos(np.pi * z)) / np.pi) / np.pi
+    )
+
+
 def smooth_step_slope(s, width):
     """Derivative of :func:`smooth_step` with respect to ``s`` (non-positive)."""
     z = s / width

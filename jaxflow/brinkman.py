@@ -30,6 +30,7 @@ import numpy as np
 
 from jaxflow.bodies import (
     BandOverlapWarning,
+    first_moment,
     overlapping_bands,
     rotation_direction,
     smooth_step,
@@ -61,22 +62,43 @@ class Penalisation(NamedTuple):
     dir_v: jnp.ndarray
     grad_x: jnp.ndarray  # (n_bodies, ...) d(chi_k)/dx at the cell centres
     grad_y: jnp.ndarray
+    # Boundary data immersion's first-moment term (None: zeroth order only).
+    mu1_u: jnp.ndarray | None = None  # (n_bodies, 2, ...) mu_1 n / (2 h) at x-faces
+    mu1_v: jnp.ndarray | None = None
+    ddn_dir_u: jnp.ndarray | None = None  # (n_bodies, ...) mu_1 d(dir_k)/dn
+    ddn_dir_v: jnp.ndarray | None = None
 
 
 def _box(lo_x, hi_x, lo_y, hi_y, h, nx, ny):
-    i0 = max(int(np.floor(lo_x / h)) - 2, 0)
-    i1 = min(int(np.ceil(hi_x / h)) + 3, nx)
-    j0 = max(int(np.floor(lo_y / h)) - 2, 0)
-    j1 = min(int(np.ceil(hi_y / h)) + 3, ny)
+    # One row short of each edge, so the first-moment term's centred differences have
+    # a neighbour on every side (the bands end a cell or more inside the domain:
+    # ``bodies.check_layout``).
+    i0 = max(int(np.floor(lo_x / h)) - 2, 1)
+    i1 = min(int(np.ceil(hi_x / h)) + 3, nx - 1)
+    j0 = max(int(np.floor(lo_y / h)) - 2, 1)
+    j1 = min(int(np.ceil(hi_y / h)) + 3, ny - 1)
     return Box(i0, i1, j0, j1)
 
 
-def make_penalisation(grid: Grid, bodies, width: float, dt: float, eta, dtype):
+#: Body treatments: ``"brinkman"`` blends with the mask alone (zeroth order, Weymouth &
+#: Yue 2011); ``"bdim"`` adds the kernel's first moment (Maertens & Weymouth 2015).
+IMMERSIONS = ("brinkman", "bdim")
+
+
+def make_penalisation(
+    grid: Grid, bodies, width: float, dt: float, eta, dtype, immersion="brinkman"
+):
     """Masks of ``bodies`` (Circles) on ``grid`` with smoothing half-width ``width``
     (D).
 
+    With ``immersion = "bdim"`` the first-moment arrays are built too (``eta`` must then
+    be None: the moments belong to the blending, not to a finite permeability).
     Returns None when there are no bodies.
     """
+    if immersion not in IMMERSIONS:
+        raise ValueError(f"immersion must be one of {IMMERSIONS}, got {immersion!r}")
+    if immersion == "bdim" and eta is not None:
+        raise ValueError("immersion 'bdim' needs eta = None (the blending limit)")
     if not bodies:
         return None
     pairs = overlapping_bands(bodies, width)
@@ -130,6 +152,36 @@ def make_penalisation(grid: Grid, bodies, width: float, dt: float, eta, dtype):
     def arr(a):
         return jnp.asarray(np.asarray(a), dtype=dtype)
 
+    extra = {}
+    if immersion == "bdim":
+        h = grid.h
+
+        def moments(x, y, component):
+            # mu_1 n_k per body, and mu_1 n_k . grad(dir_k) by the same centred
+            # difference the step takes of the fluid velocity.
+            mu, ddn = [], []
+            for b in bodies:
+                dx, dy = x - b.x, y - b.y
+                rho = np.maximum(np.hypot(dx, dy), 1e-12)
+                m = first_moment(b.signed_distance(x, y), width)
+                mx, my = m * dx / rho, m * dy / rho
+                mu.append(np.stack([mx, my]) / (2 * h))
+
+                def d(xx, yy, b=b):
+                    return rotation_direction(b, xx, yy)[component]
+
+                ddx = d(x + h, y) - d(x - h, y)
+                ddy = d(x, y + h) - d(x, y - h)
+                ddn.append((mx * ddx + my * ddy) / (2 * h))
+            return np.stack(mu), np.stack(ddn)
+
+        mu1_u, ddn_u = moments(*on(grid.u_points(), box_u), 0)
+        mu1_v, ddn_v = moments(*on(grid.v_points(), box_v), 1)
+        extra = dict(
+            mu1_u=arr(mu1_u), mu1_v=arr(mu1_v), ddn_dir_u=arr(ddn_u),
+            ddn_dir_v=arr(ddn_v),
+        )
+
     return Penalisation(
         box_u,
         box_v,
@@ -142,6 +194,7 @@ def make_penalisation(grid: Grid, bodies, width: float, dt: float, eta, dtype):
         arr(dir_v),
         arr(gx),
         arr(gy),
+        **extra,
     )
 
 
@@ -182,6 +235,14 @@ def penalise(pen: Penalisation, u, v, rotation, split: str = "share"):
     vc = _cut(v, pen.box_v)
     du = pen.beta_u * (ub - uc)
     dv = pen.beta_v * (vb - vc)
+    if pen.mu1_u is not None:
+        # Boundary data immersion's first-order term, mu_1 d(f - b)/dn (Maertens &
+        # Weymouth 2015, eq. 14): it moves the blended velocity's zero to the surface,
+        # where the zeroth-order blend leaves it a fraction of the band inside.
+        mu_u = _first_moment_terms(u, pen.box_u, pen.mu1_u, pen.ddn_dir_u, rot)
+        mu_v = _first_moment_terms(v, pen.box_v, pen.mu1_v, pen.ddn_dir_v, rot)
+        du = du + mu_u.sum(0)
+        dv = dv + mu_v.sum(0)
     if split == "share":
         removed = jnp.stack(
             [
@@ -201,9 +262,23 @@ def penalise(pen: Penalisation, u, v, rotation, split: str = "share"):
             ],
             axis=1,
         )
+        if pen.mu1_u is not None:  # each body's own moment term
+            removed = removed - jnp.stack(
+                [mu_u.sum((1, 2)), mu_v.sum((1, 2))], axis=1
+            )
     u = u.at[pen.box_u.i0 : pen.box_u.i1, pen.box_u.j0 : pen.box_u.j1].add(du)
     v = v.at[pen.box_v.i0 : pen.box_v.i1, pen.box_v.j0 : pen.box_v.j1].add(dv)
     return u, v, removed
+
+
+def _first_moment_terms(f, box, mu1, ddn_dir, rot):
+    """Per body ``mu_1 n_k . grad(f) - rot_k mu_1 n_k . grad(dir_k)`` on ``box``."""
+    g = f[box.i0 - 1 : box.i1 + 1, box.j0 - 1 : box.j1 + 1]
+    dfdx = g[2:, 1:-1] - g[:-2, 1:-1]  # the 1 / (2 h) is in mu1
+    dfdy = g[1:-1, 2:] - g[1:-1, :-2]
+    return (
+        mu1[:, 0] * dfdx + mu1[:, 1] * dfdy - rot[:, None, None] * ddn_dir
+    )
 
 
 def pressure_force(pen: Penalisation, p, h):

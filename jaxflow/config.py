@@ -46,6 +46,11 @@ class FlowConfig:
     max_rotation: float = 5.0
     mask_width: float = 1.0  # smoothing half-width, in cells
     eta: float | None = None  # Brinkman permeability; None: the eta -> 0 limit
+    # Body treatment (brinkman.IMMERSIONS): "bdim", the blend with the kernel's first
+    # moment and only the pressure increment projected after it (Maertens & Weymouth
+    # 2015; second order, VALIDATION.md); "brinkman", the zeroth-order blend with the
+    # full pressure projected after it (first order; the default before issue 9).
+    immersion: str = "bdim"
     kappa: float = 0.5  # QUICK (1/2); Lily-Pad's scheme is 1/3
     limiter: bool = True  # TVD bound on the face values
     projections: int = 2  # 2: Lily-Pad's Heun; 1: predictor with the lagged pressure
@@ -102,6 +107,16 @@ class FlowConfig:
         ):
             raise ValueError(
                 f"FlowConfig.eta must be positive or None, got {self.eta!r}"
+            )
+        if self.immersion not in ("brinkman", "bdim"):
+            raise ValueError(
+                "FlowConfig.immersion must be 'brinkman' or 'bdim', got "
+                f"{self.immersion!r}"
+            )
+        if self.immersion == "bdim" and self.eta is not None:
+            raise ValueError(
+                "FlowConfig.immersion = 'bdim' needs eta = None (the moments belong "
+                "to the blending limit)"
             )
         if self.projections not in (1, 2):
             raise ValueError(

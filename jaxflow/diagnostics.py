@@ -101,3 +101,43 @@ def summarise(cd, cl, dt: float, names) -> dict:
             "strouhal": strouhal(cl[:, k], dt),
         }
     return out
+
+
+def observed_order(h, f) -> float:
+    """Observed order of convergence ``p`` from three grids of any refinement ratios.
+
+    With ``f(h) = f0 + C h^p`` and ``h1 > h2 > h3``, ``(f2 - f1) / (f3 - f2) = r32^p
+    (r21^p - 1) / (r32^p - 1)``, ``r21 = h1 / h2``, ``r32 = h2 / h3`` (Roache 1998,
+    §5.4; Celik et al. 2008, eq. 3 for unequal ratios), solved for ``p`` by bisection
+    on [0.05, 10]. NaN where the three values do not converge monotonically (the
+    differences change sign, or the ratio falls outside that range of ``p``).
+    """
+    (h1, h2, h3), (f1, f2, f3) = np.asarray(h, float), np.asarray(f, float)
+    if not h1 > h2 > h3 > 0:
+        raise ValueError(f"need h1 > h2 > h3 > 0, got {h1}, {h2}, {h3}")
+    d21, d32 = f2 - f1, f3 - f2
+    if d32 == 0 or d21 * d32 <= 0:
+        return float("nan")
+    target = d21 / d32
+    r21, r32 = h1 / h2, h2 / h3
+
+    def ratio(p):
+        return r32**p * (r21**p - 1) / (r32**p - 1)
+
+    lo, hi = 0.05, 10.0
+    if not ratio(lo) <= target <= ratio(hi):
+        return float("nan")
+    for _ in range(80):  # ratio(p) grows with p
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ratio(mid) < target else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def richardson(h, f, p: float) -> float:
+    """Richardson's estimate of ``f`` at ``h = 0`` from the two finest of ``(h, f)``:
+    ``f_fine + (f_fine - f_coarse) / ((h_coarse / h_fine)^p - 1)``."""
+    h = np.asarray(h, float)
+    f = np.asarray(f, float)
+    order = np.argsort(h)
+    (hf, hc), (ff, fc) = h[order[:2]], f[order[:2]]
+    return float(ff + (ff - fc) / ((hc / hf) ** p - 1))

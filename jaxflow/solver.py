@@ -104,7 +104,12 @@ def make_rhs(config: FlowConfig, advection=None):
 
 
 def make_step(
-    config: FlowConfig, *, advection=None, pressure_solver=None, force_split="share"
+    config: FlowConfig,
+    *,
+    advection=None,
+    pressure_solver=None,
+    force_split="share",
+    incremental_pressure=None,
 ):
     """Build ``step(state, rotation) -> (state, forces)`` for ``config``.
 
@@ -112,7 +117,11 @@ def make_step(
     QUICK with a TVD bound) and ``pressure_solver(nx, ny, h, dtype) -> solve`` (default
     the fast Neumann DCT solve). ``force_split`` says how ``Forces.total`` divides the
     reaction where two bodies' masks overlap (``brinkman.penalise``); the flow is the
-    same either way.
+    same either way. ``incremental_pressure`` (default: on for ``immersion = "bdim"``)
+    puts the last pressure's gradient into the velocity before the bodies are blended
+    in, so that the projection after the blend removes only the pressure's increment,
+    O(dt^2), and leaves the body's velocity nearly as the blend set it; with the full
+    pressure projected after the blend the bodies slip by ``dt grad p``, O(dt).
     """
     if force_split not in FORCE_SPLITS:
         raise ValueError(
@@ -121,7 +130,11 @@ def make_step(
     dtype = _dtype(config)
     grid = config.grid
     h, dt = config.h, config.dt
-    pen = make_penalisation(grid, config.bodies, config.width, dt, config.eta, dtype)
+    pen = make_penalisation(
+        grid, config.bodies, config.width, dt, config.eta, dtype, config.immersion
+    )
+    if incremental_pressure is None:
+        incremental_pressure = config.immersion == "bdim"
     solve = (pressure_solver or make_neumann_solver)(grid.nx, grid.ny, h, dtype)
     rhs = make_rhs(config, advection)
     n_bodies = len(config.bodies)
@@ -162,7 +175,42 @@ def make_step(
         u2, v2, phi, m2 = stage(u2, v2, rotation)
         return u2, v2, phi / dt, m2 * h**2 / dt
 
-    advance = heun if config.projections == 2 else heun_lagged_pressure
+    def heun_incremental(state: FlowState, rotation):
+        # Heun's scheme with each stage's pressure split into the last known one, put
+        # in before the blend, and an increment, projected after it.
+        u0, v0, p0 = state.u, state.v, state.p
+        ru0, rv0 = rhs(u0, v0)
+        u1, v1 = subtract_gradient(u0 + dt * ru0, v0 + dt * rv0, dt * p0, h)
+        u1, v1, phi1, m1 = stage(u1, v1, rotation)
+        p1 = p0 + phi1 / dt
+        ru1, rv1 = rhs(u1, v1)
+        # (u0 + u1 + dt R1) / 2 holds -dt/2 grad p1; the other half goes in here.
+        u2, v2 = subtract_gradient(
+            0.5 * (u0 + u1 + dt * ru1), 0.5 * (v0 + v1 + dt * rv1), 0.5 * dt * p1, h
+        )
+        u2, v2, phi2, m2 = stage(u2, v2, rotation)
+        return u2, v2, p1 + phi2 / dt, (0.5 * m1 + m2) * h**2 / dt
+
+    def heun_lagged_incremental(state: FlowState, rotation):
+        # The one-projection scheme with the corrector's pressure incremental too.
+        u0, v0, p0 = state.u, state.v, state.p
+        ru0, rv0 = rhs(u0, v0)
+        gu, gv = subtract_gradient(ru0, rv0, p0, h)
+        u1, v1, _, _ = stage(u0 + dt * gu, v0 + dt * gv, rotation, projected=False)
+        ru1, rv1 = rhs(u1, v1)
+        u2, v2 = subtract_gradient(
+            u0 + 0.5 * dt * (ru0 + ru1), v0 + 0.5 * dt * (rv0 + rv1), dt * p0, h
+        )
+        u2, v2, phi, m2 = stage(u2, v2, rotation)
+        return u2, v2, p0 + phi / dt, m2 * h**2 / dt
+
+    schemes = {
+        (2, False): heun,
+        (1, False): heun_lagged_pressure,
+        (2, True): heun_incremental,
+        (1, True): heun_lagged_incremental,
+    }
+    advance = schemes[config.projections, bool(incremental_pressure)]
 
     def step(state: FlowState, rotation):
         rotation = jnp.asarray(rotation, dtype)
@@ -199,7 +247,8 @@ def initial_state(config: FlowConfig, perturbation: float = 0.0) -> FlowState:
         )
     v = jnp.asarray(v, dtype)
     pen = make_penalisation(
-        grid, config.bodies, config.width, config.dt, config.eta, dtype
+        grid, config.bodies, config.width, config.dt, config.eta, dtype,
+        config.immersion,
     )
     solve = make_neumann_solver(grid.nx, grid.ny, config.h, dtype)
     u, v, _ = penalise(pen, u, v, jnp.zeros(len(config.bodies), dtype))

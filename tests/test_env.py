@@ -100,8 +100,11 @@ def test_vmap_over_params_equals_loop(env):
             eps_max=float(params.eps_max[k]), cl_weight=float(params.cl_weight[k])
         )
         single = jax.jit(env.step)(key, state, jnp.array([-1.0, 1.0]), p)
+        # float32 sums in another order: compare to the observation's scale, so a
+        # small lift beside the drag is not held to 1e-5 of itself
+        obs = np.asarray(single[0])
         np.testing.assert_allclose(
-            np.asarray(batched[0][k]), np.asarray(single[0]), rtol=1e-5
+            np.asarray(batched[0][k]), obs, rtol=0, atol=1e-5 * np.abs(obs).max()
         )
         np.testing.assert_allclose(float(batched[2][k]), float(single[2]), rtol=1e-5)
 

@@ -30,3 +30,24 @@ def test_grid_study_writes_resumes_and_refuses(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as err:
         grid_study.main([*args[:4], "--eps", "x", "--out", str(out)])
     assert err.value.code == 2
+
+
+def test_convergence_orders_and_extrapolates_each_group():
+    rows = []
+    for n in (24, 32, 48):
+        for eps in (0.0, 5.0):
+            h = 1.0 / n
+            main = 2.0 + 3.0 * h**2 if eps == 0 else -1.0 + h
+            if eps == 5.0 and n == 32:
+                main = -1.2  # a dip between 24 and 48: not monotone
+            rows.append({"cells_per_d": n, "mask_width": 1.0, "eps": eps,
+                         "immersion": "bdim", "cd": {"main": main, "all": main}})
+    rows.append({"cells_per_d": 24, "mask_width": 0.5, "eps": 0.0, "cd": {"main": 1}})
+    out = grid_study.convergence(rows)
+    assert {(c["eps"], c["body"]) for c in out} == {
+        (0.0, "main"), (0.0, "all"), (5.0, "main"), (5.0, "all")}
+    smooth = next(c for c in out if c["eps"] == 0.0 and c["body"] == "main")
+    assert smooth["order"] == pytest.approx(2.0, abs=1e-6)
+    assert smooth["extrapolated"] == pytest.approx(2.0, abs=1e-9)
+    jumpy = next(c for c in out if c["eps"] == 5.0 and c["body"] == "main")
+    assert jumpy["extrapolated"] is None

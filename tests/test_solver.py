@@ -40,9 +40,10 @@ def test_uniform_flow_without_bodies_stays_uniform(projections):
     np.testing.assert_allclose(np.asarray(state.v), 0.0, atol=1e-6)
 
 
+@pytest.mark.parametrize("immersion", ["brinkman", "bdim"])
 @pytest.mark.parametrize("projections", [1, 2])
-def test_body_at_rest_in_fluid_at_rest_stays_at_rest(projections):
-    cfg = small_three(u_in=0.0, projections=projections)
+def test_body_at_rest_in_fluid_at_rest_stays_at_rest(projections, immersion):
+    cfg = small_three(u_in=0.0, projections=projections, immersion=immersion)
     state = initial_state(cfg)
     state, forces = jax.jit(make_rollout(cfg, 40))(state, jnp.zeros(3))
     assert float(jnp.abs(state.u).max()) < 1e-6
@@ -50,9 +51,10 @@ def test_body_at_rest_in_fluid_at_rest_stays_at_rest(projections):
     assert float(jnp.abs(forces.total).max()) < 1e-5
 
 
+@pytest.mark.parametrize("immersion", ["brinkman", "bdim"])
 @pytest.mark.parametrize("projections", [1, 2])
-def test_projected_flow_is_divergence_free_float32(projections):
-    cfg = small_three(projections=projections)
+def test_projected_flow_is_divergence_free_float32(projections, immersion):
+    cfg = small_three(projections=projections, immersion=immersion)
     state = initial_state(cfg, perturbation=0.1)
     state, _ = jax.jit(make_rollout(cfg, 30))(state, jnp.array([0.0, -2.0, 2.0]))
     assert state.u.dtype == jnp.float32
@@ -76,10 +78,15 @@ def test_rotation_drives_flow_around_a_spinning_cylinder():
     assert float(state.v[i, j]) > 0.05
 
 
-@pytest.mark.parametrize("projections", [1, 2])
-def test_mirror_symmetry(x64, projections):
+@pytest.mark.parametrize(
+    "projections, immersion", [(1, "brinkman"), (2, "brinkman"), (2, "bdim")]
+)
+def test_mirror_symmetry(x64, projections, immersion):
     """(eps1, eps2) and (-eps2, -eps1): equal Cd, opposite Cl (Fan et al. Fig. 1)."""
-    cfg = small_three(dtype="float64", max_rotation=3.0, projections=projections)
+    cfg = small_three(
+        dtype="float64", max_rotation=3.0, projections=projections,
+        immersion=immersion,
+    )
     roll = jax.jit(make_rollout(cfg, 200))
     s0 = initial_state(cfg)
     _, fa = roll(s0, jnp.array([0.0, -1.0, 3.0]))
@@ -154,6 +161,7 @@ def test_checkpointed_rollout_equals_plain():
         (dict(max_rotation=10.0), "dt"),
         (dict(dtype="float16"), "dtype"),
         (dict(projections=3), "projections"),
+        (dict(immersion="ibm"), "immersion"),
     ],
 )
 def test_bad_configuration_names_the_field(changes, field):
@@ -182,9 +190,10 @@ def test_blow_up_names_step_and_time():
     check_finite(Forces(np.zeros((4, 1, 2)), np.zeros((4, 1, 2))), 0.0, 0.1)
 
 
-def test_gradient_of_mean_drag_matches_finite_differences(x64):
+@pytest.mark.parametrize("immersion", ["brinkman", "bdim"])
+def test_gradient_of_mean_drag_matches_finite_differences(x64, immersion):
     """d(mean Cd)/d(eps1, eps2) through a checkpointed rollout, against central FD."""
-    cfg = small_three(dtype="float64")
+    cfg = small_three(dtype="float64", immersion=immersion)
     s0 = initial_state(cfg, perturbation=0.1)
     s0, _ = jax.jit(make_rollout(cfg, 50))(s0, jnp.zeros(3))
     roll = make_rollout(cfg, 32, inner=16)

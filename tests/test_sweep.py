@@ -48,22 +48,29 @@ def test_resumed_sweep_gives_the_same_table(tmp_path, cache, monkeypatch):
     whole = tmp_path / "whole"
     summary = static_sweep.main(ARGS + ["--out", str(whole)])
     full = table(whole / "table.csv")
-    assert full.shape == (9, 8)
+    assert full.shape == (9, 12)  # 8 of the main cylinder's, 4 of the other bodies'
+    with open(whole / "table.csv") as f:
+        rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    for r in rows:  # the bodies' sum is the main cylinder's plus the two others'
+        assert r["cd_all"] == pytest.approx(
+            r["cd_mean"] + r["cd_control1"] + r["cd_control2"], abs=1e-5
+        )
+    assert any(abs(r["cd_control1"]) > 1e-3 for r in rows)
 
     resumed = tmp_path / "resumed"
     real_append = static_sweep.append_rows
     calls = []
 
-    def killed_after_first_batch(path, rows):
+    def killed_after_first_batch(path, rows, fields):
         if calls:
             raise KeyboardInterrupt
         calls.append(1)
-        real_append(path, rows)
+        real_append(path, rows, fields)
 
     monkeypatch.setattr(static_sweep, "append_rows", killed_after_first_batch)
     with pytest.raises(KeyboardInterrupt):
         static_sweep.main(ARGS + ["--out", str(resumed)])
-    assert table(resumed / "table.csv").shape == (4, 8)
+    assert table(resumed / "table.csv").shape == (4, 12)
     monkeypatch.setattr(static_sweep, "append_rows", real_append)
     again = static_sweep.main(ARGS + ["--out", str(resumed)])
     assert again["points_this_run"] == 5  # the finished four were not redone
@@ -111,3 +118,6 @@ def test_same_sweep_tolerates_fields_added_at_their_defaults():
     assert not static_sweep.same_sweep({**older, "n": 11}, current)
     changed = {"flow": {**paper().to_dict(), "re": 400.0}, "n": 13}
     assert not static_sweep.same_sweep(changed, current)
+    # a folder from before the scheme version was recorded holds scheme-1 rows
+    assert not static_sweep.same_sweep(older, {**current, "scheme": 2})
+    assert static_sweep.same_sweep({**older, "scheme": 2}, {**current, "scheme": 2})
