@@ -74,8 +74,9 @@ def test_bad_options_exit_with_status_2():
 def test_the_split_ambiguity_vanishes_as_the_gap_is_resolved(u_in):
     """Main cylinder at rest, control cylinders at (-2, 2), g/D = 0.025, Re 100, from
     rest, mean over t = 1-2: at 24, 48 and 96 cells/D (gap 0.6, 1.2 and 2.4 cells) the
-    two splits of the main cylinder's force differ by 0.17, 0.02, 0 in fluid at rest
-    and 0.17, 0.02, 0 in the stream (measured; VALIDATION.md). What must hold: the
+    two splits of the main cylinder's force differed by 0.17, 0.02, 0 in fluid at rest
+    and in the stream under the first body treatment, and differ by 0.12, 0.009, 0 at
+    rest under boundary data immersion (measured; VALIDATION.md). What must hold: the
     difference shrinks with every refinement and is gone once the bands separate;
     the total does not depend on the split."""
     rows = force_split.main(["--gap", "0.025", "--u-in", str(u_in), "--t-end", "2",

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from jaxflow.config import paper, published_code, single_cylinder
-from jaxflow.diagnostics import coefficients, recirculation_length, strouhal
+from jaxflow.diagnostics import (
+    amplitude,
+    coefficients,
+    recirculation_length,
+    strouhal,
+)
 from jaxflow.wake import run_from_rest
 
 pytestmark = pytest.mark.slow
@@ -24,20 +29,27 @@ def run_single(re, cells_per_d, dt, t_end, average_from):
 
 
 def test_re40_steady_drag_and_recirculation():
-    """Literature (Dennis & Chang 1970; Fornberg 1980; Tritton 1959): Cd 1.50-1.60,
-    recirculation length 2.1-2.3 D."""
+    """At the paper's 24 cells/D. Literature (Dennis & Chang 1970; Fornberg 1980): Cd
+    1.50-1.60, recirculation length 2.1-2.3 D; both asserted (issue 9). Measured
+    (VALIDATION.md): Cd 1.590, L/D 2.145."""
     dt = round(0.8 * single_cylinder(re=40, cells_per_d=24, dt=1e-4).max_stable_dt, 6)
     cfg, state, cd, cl = run_single(40.0, 24, dt, 60.0, 50.0)
-    assert 1.50 <= cd.mean() <= 1.65
+    assert 1.50 <= cd.mean() <= 1.60
     assert np.std(cl) < 1e-2  # steady
-    assert 2.0 <= recirculation_length(state.u, cfg.grid, cfg.bodies[0]) <= 2.5
+    assert 2.1 <= recirculation_length(state.u, cfg.grid, cfg.bodies[0]) <= 2.3
 
 
 def test_re100_shedding_drag_and_strouhal():
-    """Literature (Williamson 1996; Park et al. 1998): Cd 1.33-1.36, St 0.164-0.166."""
-    cfg, _, cd, cl = run_single(100.0, 32, 0.009375, 200.0, 120.0)
-    assert 1.30 <= cd.mean() <= 1.45
-    assert 0.155 <= strouhal(cl, cfg.dt) <= 0.175
+    """At the paper's 24 cells/D. Literature (Williamson 1996; Park et al. 1998): Cd
+    1.33-1.36, St 0.164-0.166, Cl amplitude about 0.33, all for an unbounded stream.
+    Asserted: Cd within 4 % of 1.34 (issue 9's target, 1.2864-1.3936), St within 4 %
+    of the band (0.1574-0.1726) and the Cl amplitude within 10 % of 0.33; this domain's
+    5 % blockage is not corrected for. Measured (VALIDATION.md): Cd 1.369, St 0.171,
+    Cl amplitude 0.320."""
+    cfg, _, cd, cl = run_single(100.0, 24, 0.0125, 200.0, 120.0)
+    assert 0.96 * 1.34 <= cd.mean() <= 1.04 * 1.34
+    assert 0.96 * 0.164 <= strouhal(cl, cfg.dt) <= 1.04 * 0.166
+    assert abs(amplitude(cl) - 0.33) <= 0.033
 
 
 @pytest.mark.parametrize("preset", [paper, published_code])
