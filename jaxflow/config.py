@@ -48,8 +48,9 @@ class FlowConfig:
     eta: float | None = None  # Brinkman permeability; None: the eta -> 0 limit
     # Body treatment (brinkman.IMMERSIONS): "bdim", the blend with the kernel's first
     # moment and only the pressure increment projected after it (Maertens & Weymouth
-    # 2015; second order, VALIDATION.md); "brinkman", the zeroth-order blend with the
-    # full pressure projected after it (first order; the default before issue 9).
+    # 2015; no first-order error left, VALIDATION.md); "brinkman", the zeroth-order
+    # blend with the full pressure projected after it (first order; the default
+    # before issue 9).
     immersion: str = "bdim"
     kappa: float = 0.5  # QUICK (1/2); Lily-Pad's scheme is 1/3
     limiter: bool = True  # TVD bound on the face values
