@@ -77,7 +77,7 @@ def run_one(args, n: int, t_end: float, average_from: float) -> dict:
 
 def table(results: dict[int, dict]) -> dict:
     """Per-resolution rows and the orders and extrapolations of their Cd."""
-    from jaxflow.diagnostics import observed_order, richardson
+    from jaxflow.diagnostics import extrapolate
 
     cells = sorted(results)
     rows = []
@@ -94,10 +94,8 @@ def table(results: dict[int, dict]) -> dict:
         h = [1.0 / r["cells_per_d"] for r in trio]
         entry = {"cells": [r["cells_per_d"] for r in trio]}
         for key in ("cd", "cd_pressure"):
-            f = [r[key] for r in trio]
-            q = observed_order(h, f)
-            entry[f"{key}_order"] = q
-            entry[f"{key}_extrapolated"] = richardson(h, f, q) if q == q else None
+            p, f0 = extrapolate(h, [r[key] for r in trio])
+            entry[f"{key}_order"], entry[f"{key}_extrapolated"] = p, f0
         orders.append(entry)
     return {"rows": rows, "orders": orders}
 

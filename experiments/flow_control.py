@@ -56,9 +56,11 @@ class SettingsError(ValueError):
 
 def add_immersion_argument(parser) -> None:
     """``--immersion bdim|brinkman`` (default None: the FlowConfig default, bdim)."""
+    from jaxflow.bodies import IMMERSIONS
+
     parser.add_argument(
         "--immersion",
-        choices=["bdim", "brinkman"],
+        choices=IMMERSIONS,
         default=None,
         help="body treatment (default bdim; brinkman: the first-order one used "
         "before issue 9)",

@@ -68,7 +68,7 @@ def convergence(rows) -> list[dict]:
     body's Cd by resolution, the observed order of the three finest and Richardson's
     estimate from it (None where they do not converge monotonically, which is then
     the finding: no extrapolation is defensible; ``jaxflow.diagnostics``)."""
-    from jaxflow.diagnostics import observed_order, richardson
+    from jaxflow.diagnostics import extrapolate
 
     groups = {}
     for r in rows:
@@ -82,12 +82,11 @@ def convergence(rows) -> list[dict]:
         fine = rs[-3:]
         h = [1.0 / r["cells_per_d"] for r in fine]
         for body in rs[0]["cd"]:
-            f = [r["cd"][body] for r in fine]
-            p = observed_order(h, f)
+            p, f0 = extrapolate(h, [r["cd"][body] for r in fine])
             out.append({"immersion": immersion, "mask_width": w, "eps": eps,
                         "body": body, "cells": [r["cells_per_d"] for r in rs],
                         "cd": [r["cd"][body] for r in rs], "order": p,
-                        "extrapolated": richardson(h, f, p) if p == p else None})
+                        "extrapolated": f0})
     return out
 
 

@@ -37,6 +37,12 @@ class Circle:
         return np.hypot(x - self.x, y - self.y) - self.r
 
 
+#: Body treatments (``FlowConfig.immersion``): ``"bdim"``, boundary data immersion with
+#: the kernel's first moment (Maertens & Weymouth 2015); ``"brinkman"``, the blend with
+#: the mask alone (zeroth order, Weymouth & Yue 2011).
+IMMERSIONS = ("bdim", "brinkman")
+
+
 def smooth_step(s, width):
     """Solid fraction: 1 for ``s <= -width``, 0 for ``s >= width``, C1 in between.
 

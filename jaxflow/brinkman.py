@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxflow.bodies import (
+    IMMERSIONS,
     BandOverlapWarning,
     first_moment,
     overlapping_bands,
@@ -78,11 +79,6 @@ def _box(lo_x, hi_x, lo_y, hi_y, h, nx, ny):
     j0 = max(int(np.floor(lo_y / h)) - 2, 1)
     j1 = min(int(np.ceil(hi_y / h)) + 3, ny - 1)
     return Box(i0, i1, j0, j1)
-
-
-#: Body treatments: ``"brinkman"`` blends with the mask alone (zeroth order, Weymouth &
-#: Yue 2011); ``"bdim"`` adds the kernel's first moment (Maertens & Weymouth 2015).
-IMMERSIONS = ("brinkman", "bdim")
 
 
 def make_penalisation(

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from jaxflow.bodies import Circle, check_layout
+from jaxflow.bodies import IMMERSIONS, Circle, check_layout
 from jaxflow.grid import Grid
 
 
@@ -46,7 +46,7 @@ class FlowConfig:
     max_rotation: float = 5.0
     mask_width: float = 1.0  # smoothing half-width, in cells
     eta: float | None = None  # Brinkman permeability; None: the eta -> 0 limit
-    # Body treatment (brinkman.IMMERSIONS): "bdim", the blend with the kernel's first
+    # Body treatment (bodies.IMMERSIONS): "bdim", the blend with the kernel's first
     # moment and only the pressure increment projected after it (Maertens & Weymouth
     # 2015; no first-order error left, VALIDATION.md); "brinkman", the zeroth-order
     # blend with the full pressure projected after it (first order; the default
@@ -109,9 +109,9 @@ class FlowConfig:
             raise ValueError(
                 f"FlowConfig.eta must be positive or None, got {self.eta!r}"
             )
-        if self.immersion not in ("brinkman", "bdim"):
+        if self.immersion not in IMMERSIONS:
             raise ValueError(
-                "FlowConfig.immersion must be 'brinkman' or 'bdim', got "
+                f"FlowConfig.immersion must be one of {IMMERSIONS}, got "
                 f"{self.immersion!r}"
             )
         if self.immersion == "bdim" and self.eta is not None:

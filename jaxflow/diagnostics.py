@@ -141,3 +141,11 @@ def richardson(h, f, p: float) -> float:
     order = np.argsort(h)
     (hf, hc), (ff, fc) = h[order[:2]], f[order[:2]]
     return float(ff + (ff - fc) / ((hc / hf) ** p - 1))
+
+
+def extrapolate(h, f) -> tuple[float, float | None]:
+    """``(order, estimate at h = 0)`` from three grids: :func:`observed_order`, then
+    :func:`richardson` with it; the estimate is None where the order is NaN (no
+    monotone convergence, so no extrapolation is defensible)."""
+    p = observed_order(h, f)
+    return p, (richardson(h, f, p) if np.isfinite(p) else None)

@@ -147,70 +147,51 @@ def make_step(
         u, v, phi = project(u, v, h, solve)
         return u, v, phi, removed
 
+    def blend_pressure(u, v, p, scale):
+        # With the incremental pressure, ``scale * grad p`` of the last known pressure
+        # goes into the velocity before the blend (the projection after it then
+        # carries only the increment); otherwise nothing does.
+        if not incremental_pressure:
+            return u, v
+        return subtract_gradient(u, v, scale * p, h)
+
     def heun(state: FlowState, rotation):
         # Lily-Pad's scheme: a projection after the predictor and after the corrector.
-        u0, v0 = state.u, state.v
+        u0, v0, p0 = state.u, state.v, state.p
         ru, rv = rhs(u0, v0)
-        u1, v1, phi1, m1 = stage(u0 + dt * ru, v0 + dt * rv, rotation)
+        u1, v1 = blend_pressure(u0 + dt * ru, v0 + dt * rv, p0, dt)
+        u1, v1, phi1, m1 = stage(u1, v1, rotation)
         ru, rv = rhs(u1, v1)
         u2 = 0.5 * (u0 + u1 + dt * ru)
         v2 = 0.5 * (v0 + v1 + dt * rv)
+        if incremental_pressure:
+            # (u0 + u1 + dt R1) / 2 holds -dt/2 grad p1; the other half goes in here.
+            p1 = p0 + phi1 / dt
+            u2, v2 = blend_pressure(u2, v2, p1, 0.5 * dt)
         u2, v2, phi2, m2 = stage(u2, v2, rotation)
         # The corrector carries half of the predictor's penalisation and pressure
         # impulse.
-        p = (0.5 * phi1 + phi2) / dt
+        p = p1 + phi2 / dt if incremental_pressure else (0.5 * phi1 + phi2) / dt
         return u2, v2, p, (0.5 * m1 + m2) * h**2 / dt
 
     def heun_lagged_pressure(state: FlowState, rotation):
         # One projection per step: the predictor uses the previous step's pressure
         # gradient instead of its own projection (an incremental pressure-correction
-        # form of Heun's method, second order in time; van Kan 1986).
-        u0, v0 = state.u, state.v
-        ru0, rv0 = rhs(u0, v0)
-        gu, gv = subtract_gradient(ru0, rv0, state.p, h)
-        u1, v1, _, _ = stage(u0 + dt * gu, v0 + dt * gv, rotation, projected=False)
-        ru1, rv1 = rhs(u1, v1)
-        u2 = u0 + 0.5 * dt * (ru0 + ru1)
-        v2 = v0 + 0.5 * dt * (rv0 + rv1)
-        u2, v2, phi, m2 = stage(u2, v2, rotation)
-        return u2, v2, phi / dt, m2 * h**2 / dt
-
-    def heun_incremental(state: FlowState, rotation):
-        # Heun's scheme with each stage's pressure split into the last known one, put
-        # in before the blend, and an increment, projected after it.
-        u0, v0, p0 = state.u, state.v, state.p
-        ru0, rv0 = rhs(u0, v0)
-        u1, v1 = subtract_gradient(u0 + dt * ru0, v0 + dt * rv0, dt * p0, h)
-        u1, v1, phi1, m1 = stage(u1, v1, rotation)
-        p1 = p0 + phi1 / dt
-        ru1, rv1 = rhs(u1, v1)
-        # (u0 + u1 + dt R1) / 2 holds -dt/2 grad p1; the other half goes in here.
-        u2, v2 = subtract_gradient(
-            0.5 * (u0 + u1 + dt * ru1), 0.5 * (v0 + v1 + dt * rv1), 0.5 * dt * p1, h
-        )
-        u2, v2, phi2, m2 = stage(u2, v2, rotation)
-        return u2, v2, p1 + phi2 / dt, (0.5 * m1 + m2) * h**2 / dt
-
-    def heun_lagged_incremental(state: FlowState, rotation):
-        # The one-projection scheme with the corrector's pressure incremental too.
+        # form of Heun's method, second order in time; van Kan 1986); with the
+        # incremental pressure the corrector's is split the same way.
         u0, v0, p0 = state.u, state.v, state.p
         ru0, rv0 = rhs(u0, v0)
         gu, gv = subtract_gradient(ru0, rv0, p0, h)
         u1, v1, _, _ = stage(u0 + dt * gu, v0 + dt * gv, rotation, projected=False)
         ru1, rv1 = rhs(u1, v1)
-        u2, v2 = subtract_gradient(
-            u0 + 0.5 * dt * (ru0 + ru1), v0 + 0.5 * dt * (rv0 + rv1), dt * p0, h
-        )
+        u2 = u0 + 0.5 * dt * (ru0 + ru1)
+        v2 = v0 + 0.5 * dt * (rv0 + rv1)
+        u2, v2 = blend_pressure(u2, v2, p0, dt)
         u2, v2, phi, m2 = stage(u2, v2, rotation)
-        return u2, v2, p0 + phi / dt, m2 * h**2 / dt
+        p = p0 + phi / dt if incremental_pressure else phi / dt
+        return u2, v2, p, m2 * h**2 / dt
 
-    schemes = {
-        (2, False): heun,
-        (1, False): heun_lagged_pressure,
-        (2, True): heun_incremental,
-        (1, True): heun_lagged_incremental,
-    }
-    advance = schemes[config.projections, bool(incremental_pressure)]
+    advance = heun if config.projections == 2 else heun_lagged_pressure
 
     def step(state: FlowState, rotation):
         rotation = jnp.asarray(rotation, dtype)
