@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from jaxflow import validate
 from jaxflow.bodies import IMMERSIONS, Circle, check_layout
 from jaxflow.grid import Grid
 
@@ -85,12 +86,6 @@ class FlowConfig:
         if not (_is_number(self.u_in) and math.isfinite(self.u_in)):
             raise ValueError(f"FlowConfig.u_in must be finite, got {self.u_in!r}")
         if not (
-            isinstance(self.re, (int, float)) and math.isfinite(self.re) and self.re > 0
-        ):
-            raise ValueError(
-                f"FlowConfig.re must be positive and finite, got {self.re!r}"
-            )
-        if not (
             isinstance(self.cells_per_d, (int, np.integer)) and self.cells_per_d > 0
         ):
             raise ValueError(
@@ -123,6 +118,32 @@ class FlowConfig:
             raise ValueError(
                 f"FlowConfig.projections must be 1 or 2, got {self.projections!r}"
             )
+        # numpy scalars are numbers (np.float32(500) is a Reynolds number), stored as
+        # Python ones so the config hashes and serialises alike; strings are not bools
+        object.__setattr__(
+            self, "re", validate.number("FlowConfig.re", self.re, low=0, low_open=True)
+        )
+        object.__setattr__(
+            self, "limiter", validate.boolean("FlowConfig.limiter", self.limiter)
+        )
+        for name in (
+            "length",
+            "height",
+            "dt",
+            "max_rotation",
+            "mask_width",
+            "kappa",
+            "u_in",
+        ):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if self.eta is not None:
+            object.__setattr__(self, "eta", float(self.eta))
+        object.__setattr__(self, "cells_per_d", int(self.cells_per_d))
+        object.__setattr__(
+            self,
+            "projections",
+            validate.integer("FlowConfig.projections", self.projections),
+        )
         if self.max_rotation < 0:
             raise ValueError(
                 f"FlowConfig.max_rotation must be >= 0, got {self.max_rotation}"

@@ -298,6 +298,29 @@ class CylinderEnv:
         return reward(cd, cl, eps, params)
 
 
+#: The paper's reward names (Fan et al. 2020, Sec. 3): -sgn(Cd) Cd^2 ("drag"), the same
+#: minus 0.1 Cl^2 ("drag-lift"), and the power-gain efficiency eta ("power").
+REWARDS = ("drag", "drag-lift", "power")
+#: The observation filters: none, or the scalar Kalman filter (``jaxflow.filters``).
+FILTERS = ("none", "kalman")
+#: The paper's three cases (Fan et al. 2020, Sec. 3.1 and 4): reward and filter.
+CASES = {
+    "I": {"reward": "drag-lift", "filter": "kalman"},
+    "II": {"reward": "drag-lift", "filter": "none"},
+    "III": {"reward": "drag", "filter": "kalman"},
+}
+#: Lift weight w of each reward name in ``-sgn(Cd) Cd^2 - w Cl^2``, and its power
+#: weight (1: eta), as ``EnvParams`` fields.
+REWARD_PARAMS = {
+    "drag": {"cl_weight": 0.0, "power_weight": 0.0},
+    "drag-lift": {"cl_weight": 0.1, "power_weight": 0.0},
+    "power": {"cl_weight": 0.0, "power_weight": 1.0},
+}
+#: The three-cylinder flow presets (``jaxflow.config.PRESETS`` less the single
+#: cylinder): the paper's g/D = 0.025 and the published code's g/D = 0.2.
+PRESETS = ("paper", "published_code")
+
+
 def reward(cd, cl, eps, params: EnvParams):
     """The paper's rewards (Fan et al. 2020, eqs. for cases I-III and eta), blended by
     ``params.power_weight``."""

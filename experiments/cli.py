@@ -1,0 +1,392 @@
+"""One command-line convention for every ``python -m experiments.<name>``.
+
+Every command that writes results takes ``--run-dir DIR`` (a new, absent or empty
+folder), ``--resume DIR`` (continue that run; options typed beside it must agree with
+the stored ones), ``--json PATH`` (the results as JSON) and ``--no-progress``; every
+command that builds a flow takes ``--preset``, ``--cells-per-d``, ``--re``,
+``--domain LxH``, ``--immersion`` and ``--dt`` (by default the paper's 0.0075 D/U at
+24 cells per D, scaled with the cell below the stability limit elsewhere). ``--help``
+shows every default and every closed set's choices.
+
+:func:`prepare` is the one way a command opens its run folder: it parses, checks the
+folder and the output paths, on ``--resume`` restores the stored options (refusing a
+typed option that differs), builds the settings, and only then lets the command
+compute (:meth:`Prepared.start` writes the manifest). :func:`errors` turns the
+project's input errors into one ``prog: error: ...`` line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import pathlib
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+from experiments import runs
+from experiments.settings import SettingsError
+
+#: The coarsest grid the tests and small runs use: a control cylinder (d = D/8) then
+#: spans one cell. Fewer cells per D do not resolve the bodies at all.
+MIN_CELLS_PER_D = 8
+
+
+class HelpFormatter(
+    argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter
+):
+    """The module docstring as written, and every option's default (unless its help
+    already says it)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
+def make_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
+    return argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=HelpFormatter
+    )
+
+
+# -- value parsers --------------------------------------------------------------------
+
+
+def domain(text: str) -> tuple[float, float]:
+    """``16x8`` -> ``(16.0, 8.0)``: the domain's length and height in D."""
+    try:
+        length, height = (float(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected LENGTHxHEIGHT in D (e.g. 16x8), got {text!r}"
+        ) from None
+    if not (length > 0 and height > 0):
+        raise argparse.ArgumentTypeError(f"both sizes must be > 0, got {text!r}")
+    return length, height
+
+
+def int_list(text: str) -> tuple[int, ...]:
+    """``16,24,32`` -> ``(16, 24, 32)``."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a comma list of integers, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("an empty list")
+    return values
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    """``0,2.5,5`` -> ``(0.0, 2.5, 5.0)``."""
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a comma list of numbers, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("an empty list")
+    return values
+
+
+def cells_per_d(text: str) -> int:
+    """An integer number of cells per D, at least :data:`MIN_CELLS_PER_D`."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < MIN_CELLS_PER_D:
+        raise argparse.ArgumentTypeError(
+            f"{value} cells per D do not resolve the bodies (a control cylinder, "
+            f"d = D/8, needs >= {MIN_CELLS_PER_D}: one cell)"
+        )
+    return value
+
+
+def cells_list(text: str) -> tuple[int, ...]:
+    """A comma list of resolutions, each at least :data:`MIN_CELLS_PER_D`."""
+    values = int_list(text)
+    for v in values:
+        cells_per_d(str(v))
+    return values
+
+
+def path(text: str) -> pathlib.Path:
+    """A path; ``''`` is refused (it would mean the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty path")
+    return pathlib.Path(text)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+# -- the convention's options ---------------------------------------------------------
+
+
+def add_run_arguments(
+    p: argparse.ArgumentParser,
+    *,
+    resumable: bool = True,
+    run_dir_default: str = "runs/<command>-<time>",
+    progress: bool = True,
+) -> None:
+    """``--run-dir``, ``--resume``, ``--json``, ``--no-progress``."""
+    g = p.add_argument_group("run folder (one protocol for every command)")
+    g.add_argument(
+        "--run-dir",
+        type=path,
+        default=None,
+        help=f"a new (absent or empty) folder for the run (default {run_dir_default})",
+    )
+    if resumable:
+        g.add_argument(
+            "--resume",
+            type=path,
+            default=None,
+            metavar="DIR",
+            help="continue the run in DIR; options typed beside it must equal the "
+            "stored ones",
+        )
+    g.add_argument(
+        "--json",
+        type=path,
+        default=None,
+        metavar="PATH",
+        help="also write the results to PATH",
+    )
+    if progress:
+        g.add_argument(
+            "--no-progress", action="store_true", help="no progress bars (logs, CI)"
+        )
+
+
+def add_flow_arguments(
+    p: argparse.ArgumentParser,
+    *,
+    presets: Sequence[str] | None = None,
+    preset: str | None = "paper",
+    cells: str = "one",
+    cells_default=24,
+) -> None:
+    """The flow's options: ``--preset`` (if ``presets``), ``--cells-per-d`` (one value,
+    or a comma list with ``cells="list"``), ``--re``, ``--domain LxH``,
+    ``--immersion``, ``--dt``."""
+    from jaxflow.bodies import IMMERSIONS
+
+    g = p.add_argument_group("flow")
+    if presets:
+        g.add_argument(
+            "--preset",
+            choices=tuple(presets),
+            default=preset,
+            help="flow preset (paper: g/D 0.025, Table 1; published_code: g/D 0.2)",
+        )
+    if cells == "list":
+        g.add_argument(
+            "--cells-per-d",
+            type=cells_list,
+            default=cells_default,
+            metavar="N[,N...]",
+            help=f"cells per D, a comma list (each >= {MIN_CELLS_PER_D})",
+        )
+    else:
+        g.add_argument(
+            "--cells-per-d",
+            type=cells_per_d,
+            default=cells_default,
+            metavar="N",
+            help=f"cells per D (>= {MIN_CELLS_PER_D})",
+        )
+    g.add_argument(
+        "--re",
+        type=float,
+        default=None,
+        help="Reynolds number U D / nu (default: the preset's)",
+    )
+    g.add_argument(
+        "--domain",
+        type=domain,
+        default=None,
+        metavar="LxH",
+        help="domain length x height in D (default: the preset's, 16x8)",
+    )
+    g.add_argument(
+        "--immersion",
+        choices=IMMERSIONS,
+        default=None,
+        help="body treatment (default bdim; brinkman: the first-order one "
+        "used before issue 9)",
+    )
+    g.add_argument(
+        "--dt",
+        type=float,
+        default=None,
+        help="time step in D/U (default: 0.0075 at 24 cells/D, scaled "
+        "with the cell and kept under the stability limit)",
+    )
+
+
+def flow_changes(args) -> dict:
+    """The ``FlowConfig`` changes the flow options ask for (unset ones left out)."""
+    changes = {}
+    if getattr(args, "re", None) is not None:
+        changes["re"] = args.re
+    if getattr(args, "domain", None) is not None:
+        changes["length"], changes["height"] = args.domain
+    if getattr(args, "immersion", None) is not None:
+        changes["immersion"] = args.immersion
+    if getattr(args, "dt", None) is not None:
+        changes["dt"] = args.dt
+    return changes
+
+
+# -- errors ---------------------------------------------------------------------
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that mean bad input, reported as one line."""
+    from jaxflow.wake import CacheError
+
+    return (runs.RunError, SettingsError, CacheError)
+
+
+def fail(parser: argparse.ArgumentParser, err) -> None:
+    line = str(err).strip().splitlines()
+    parser.exit(2, f"{parser.prog}: error: {line[0] if line else err}\n")
+
+
+@contextlib.contextmanager
+def errors(parser: argparse.ArgumentParser):
+    """Bad input, found before or during the run, as ``prog: error: ...``, exit 2."""
+    try:
+        yield
+    except user_errors() as err:
+        fail(parser, err)
+
+
+# -- opening the run folder ------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Prepared:
+    """A checked command line: the options to run with, the settings, the folder."""
+
+    command: str
+    args: argparse.Namespace
+    argv: list[str]
+    settings: object
+    path: pathlib.Path
+    resumed: bool
+    run: runs.Run | None = None  # the stored run on --resume; set by start() too
+
+    def start(
+        self,
+        *,
+        total: int | None = None,
+        unit: str = "episodes",
+        extra: dict | None = None,
+    ) -> runs.Run:
+        """Write the manifest (new) or take the stored run over (resume); the last
+        step before computing."""
+        if self.resumed:
+            if extra:
+                self.run.manifest.update(runs._json_value(extra))
+            if total is not None:
+                self.run.state["total"] = total
+            runs.mark_resumed(self.run)
+            return self.run
+        self.run = runs.create(
+            self.path,
+            self.command,
+            settings=_settings_dict(self.settings),
+            argv=self.argv,
+            options=vars(self.args),
+            total=total,
+            unit=unit,
+            extra=extra,
+        )
+        return self.run
+
+
+def _settings_dict(settings) -> dict:
+    if settings is None:
+        return {}
+    if hasattr(settings, "to_dict"):
+        return settings.to_dict()
+    if isinstance(settings, dict):
+        return settings
+    return dict(vars(settings))
+
+
+def default_run_dir(name: str) -> pathlib.Path:
+    """``runs/<name>-<time>``."""
+    return pathlib.Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def prepare(
+    parser: argparse.ArgumentParser,
+    argv: Sequence[str] | None,
+    command: str,
+    *,
+    build: Callable[[argparse.Namespace], object] | None = None,
+    default_dir: Callable[[argparse.Namespace, object], pathlib.Path] | None = None,
+    free: Sequence[str] = (),
+    outputs: Sequence[str] = ("json", "plot"),
+) -> Prepared:
+    """Parse and check everything that can be checked before computing.
+
+    ``build(args) -> settings`` validates the options into the command's settings
+    (raising :class:`SettingsError`); on ``--resume`` it is given the stored options
+    and its result must equal the stored settings. ``free`` names options that may
+    differ on resume (beside the protocol's own). Output files named by ``outputs``
+    are checked here.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(argv)
+    typed = runs.typed_options(parser, argv)
+    resume = getattr(args, "resume", None)
+    run_dir = getattr(args, "run_dir", None)
+    if resume is not None and run_dir is not None:
+        if pathlib.Path(resume).resolve() != pathlib.Path(run_dir).resolve():
+            raise runs.RunError("give --resume DIR or --run-dir DIR, not two folders")
+    for dest in outputs:
+        flag = runs.option_flag(parser, dest)
+        runs.check_output_file(getattr(args, dest, None), flag)
+    stored = None
+    if resume is not None:
+        stored = runs.open_resume(resume, command)
+        args = runs.check_resume_options(parser, stored, args, typed, free=free)
+    settings = build(args) if build is not None else None
+    if stored is not None:
+        runs.check_settings_match(stored, _settings_dict(settings))
+        path = pathlib.Path(resume)
+    else:
+        if run_dir is None:
+            run_dir = (
+                default_dir(args, settings)
+                if default_dir is not None
+                else default_run_dir(command.rsplit(".", 1)[-1])
+            )
+        path = runs.check_new(run_dir, command)
+    return Prepared(
+        command=command,
+        args=args,
+        argv=argv,
+        settings=settings,
+        path=path,
+        resumed=stored is not None,
+        run=stored,
+    )
