@@ -29,11 +29,24 @@ What this server does differently from the published one, on purpose:
 The agent's observation is the (filtered) ``(Cd, Cl)``, the order of the project's
 simulated task (``CylinderTask.obs_order = "cd_cl"``), so an agent trained in
 simulation reads the tank's state the same way; the wire order stays the
-published client's ``Cl_Cd``. Files under ``--run-dir``: ``config.json``,
-``checkpoints/episode_KKKK/``, ``episodes/episode_KKKK.npz``,
-``eval/episode_EEEE_R.npz`` and ``metrics.csv``.
+published client's ``Cl_Cd``.
 
-Run: ``python -m agents.serve --port 8000 --case I --calibration cal.txt``.
+The run folder follows the project's one run protocol (``agents.runfolder``):
+``--run-dir DIR`` must be absent or empty (anything else is refused, naming what is
+there), and ``config.json`` (the manifest: command, argv, every option but the token,
+the settings, package versions, devices, host, pid and the state: running, finished
+once stopped, failed with the error line, the highest episode recorded) is written
+before the server answers; then
+``checkpoints/episode_KKKK/``, ``episodes/episode_KKKK.npz``,
+``eval/episode_EEEE_R.npz`` and ``metrics.csv``. ``--resume DIR`` is the one way to
+serve a folder again (so the client's ``init(k)``/``restore(k)`` finds its
+checkpoints): its stored settings are used, an option typed beside it must equal the
+stored one (but ``--host``, ``--port``, ``--token``, ``--verbose``). The server
+starts with a fresh agent either way: the client chooses the checkpoint.
+
+    python -m agents.serve --port 8000 --case I --calibration cal.txt \\
+        --run-dir runs/serve-case-I
+    python -m agents.serve --port 8000 --resume runs/serve-case-I
 """
 
 from __future__ import annotations
@@ -60,10 +73,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents import buffer as replay
-from agents import checkpoint
+from agents import checkpoint, runfolder
+from agents.runfolder import MANIFEST, RunError
 from agents.td3 import TD3Config, TD3Params, make_td3
 from jaxflow import filters, rpc
 from jaxflow.envs.cylinders import (
+    CASES,
+    FILTERS,
+    REWARD_PARAMS,
+    REWARDS,
     TANK_RE_D_SMALL,
     EnvParams,
     reward,
@@ -85,11 +103,6 @@ UPDATE_CHUNK = 1000
 #: Most critic updates one ``train`` call may ask for (~17 h at the paper's size):
 #: a typo of a few zeros should be refused, not block the next tow for days.
 MAX_TRAIN_STEPS = 10_000_000
-#: The reward cases of Fan et al. (Sec. 4): case -> (filter, reward).
-CASES = {"I": ("kalman", "drag-lift"), "II": ("none", "drag-lift"),
-         "III": ("kalman", "drag")}
-FILTERS = ("kalman", "none")
-REWARDS = ("drag-lift", "drag", "power")
 METRICS_FIELDS = (
     "episode", "steps", "updates", "transitions", "buffer", "cd_mean", "cl_mean",
     "return", "critic_loss", "wall_s",
@@ -185,8 +198,7 @@ class ServeConfig:
         """The reward's parameters (``jaxflow.envs.cylinders.reward``)."""
         return EnvParams(
             eps_max=float(self.eps_max),
-            cl_weight=0.1 if self.reward == "drag-lift" else 0.0,
-            power_weight=1.0 if self.reward == "power" else 0.0,
+            **REWARD_PARAMS[self.reward],
             cd0=float(self.cd0),
             c_f=float(self.c_f),
             d_ratio=D_RATIO,
@@ -358,9 +370,12 @@ class AgentServer:
     """
 
     def __init__(self, config: ServeConfig, *, calibration: np.ndarray | None = None,
-                 facts: Any = None, warm_up: bool = True):
+                 facts: Any = None, warm_up: bool = True, resume: bool = False,
+                 record: dict | None = None):
         if not isinstance(config, ServeConfig):
             raise TypeError(f"expected a ServeConfig, got {type(config).__name__}")
+        if not isinstance(resume, bool):
+            raise TypeError(f"resume must be True or False, got {resume!r}")
         self.config = config
         self._run_dir = Path(config.run_dir)
         self._calibration = None if calibration is None else np.asarray(
@@ -378,6 +393,13 @@ class AgentServer:
                 )
             if self._facts is None:
                 self._facts = _tank_surrogate().TankFacts()
+        # The folder is checked before anything is built, written once it is.
+        if resume:
+            stored = open_run_dir(self._run_dir)
+            runfolder.check_settings_match(stored, dataclasses.asdict(config),
+                                           free=RESUME_FREE_SETTINGS)
+        else:
+            runfolder.check_new(self._run_dir, COMMAND)
         self._td3_config = config.td3_config()
         self._hp = config.td3_params()
         self._env_params = config.env_params()
@@ -394,13 +416,15 @@ class AgentServer:
         self._worker: threading.Thread | None = None
         self._error: str | None = None
         self._fresh()
-        self._run_dir.mkdir(parents=True, exist_ok=True)
-        checkpoint.atomic_write(
-            self._run_dir / "config.json",
-            json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True).encode(),
-        )
+        self._manifest = new_manifest(config, record,
+                                      stored.manifest if resume else None)
+        self._write_manifest()
         if warm_up:
-            self._warm_up()
+            try:
+                self._warm_up()
+            except BaseException as err:
+                self._set_state(status="failed", error=runfolder.error_line(err))
+                raise
 
     # -- compiled pieces -------------------------------------------------------------
     def _reward_values(self, next_obs: np.ndarray, action: np.ndarray) -> np.ndarray:
@@ -694,6 +718,7 @@ class AgentServer:
             cap = self._td3_config.capacity
             transitions = replay.Transition(*(x[-cap:] for x in transitions))
             _write_npz(self._run_dir / "episodes" / f"episode_{episode:04d}.npz", rec)
+            self._set_state(done=max(episode, self._manifest["state"]["done"]))
             self._key, k_train = jax.random.split(self._key)
             self._phase = "trained"
             summary = {
@@ -815,9 +840,33 @@ class AgentServer:
                     "steps": len(self._actions), "buffer_size": self.buffer_size,
                     "training": bool(self._worker and self._worker.is_alive())}
 
-    def close(self) -> None:
-        """Wait for a running training (its results land in the run folder)."""
+    def close(self, error: BaseException | None = None) -> None:
+        """Wait for a running training (its results land in the run folder), then
+        record the server as stopped (``finished``) or, with ``error``, failed."""
         self.wait()
+        if error is None:
+            self._set_state(status="finished", error=None)
+        else:
+            self._set_state(status="failed", error=runfolder.error_line(error))
+
+    def _write_manifest(self) -> None:
+        with self._lock:
+            self._manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            self._run_dir.mkdir(parents=True, exist_ok=True)
+            checkpoint.atomic_write(
+                self._run_dir / MANIFEST,
+                json.dumps(self._manifest, indent=2, default=str).encode(),
+            )
+
+    def _set_state(self, **fields) -> None:
+        with self._lock:
+            self._manifest["state"].update(fields)
+            self._write_manifest()
+
+    @property
+    def manifest(self) -> dict:
+        """The run folder's ``config.json`` as last written."""
+        return json.loads(json.dumps(self._manifest, default=str))
 
     def methods(self) -> dict:
         """Protocol A's names -> callables checking their argument count."""
@@ -878,6 +927,54 @@ def _append_metrics(path: Path, row: dict) -> None:
     checkpoint.atomic_write(path, (old + out.getvalue()).encode())
 
 
+# -- the run folder -----------------------------------------------------------------
+#
+# The project's one run protocol (agents.runfolder; experiments.runs re-exports it):
+# a new server takes a folder that does not exist or is empty, anything else is
+# refused in one line naming what is there; ``--resume DIR`` (``resume=True``) is the
+# one way to serve a folder again, only one of this command with the same settings;
+# the manifest ``config.json`` is written before the server answers. State:
+# ``running`` while serving, ``finished`` once stopped cleanly, ``failed`` with the
+# error line; ``done``: the highest episode recorded in the folder. This server's
+# own: the token is never stored (``main``), a folder served by any live process of
+# this machine is refused, and each resume is listed in the manifest.
+
+COMMAND = "agents.serve"
+#: Settings that may differ on resume: where the folder is, how much to log.
+RESUME_FREE_SETTINGS = ("run_dir", "verbose")
+RunDirError = RunError  # the name this module had for it (tests use it)
+
+
+def open_run_dir(path) -> runfolder.Run:
+    """The run folder ``--resume DIR`` names: a readable run of this command, not
+    served by a live process on this machine."""
+    manifest = runfolder.read_manifest(path, COMMAND)
+    # Any live process counts, not only a python one: two servers writing one
+    # folder would mix two agents' checkpoints and records of real tows.
+    pid = runfolder.live_pid(manifest, program=None)
+    if pid is not None:
+        raise RunError(f"--resume {path}: a server is still serving it "
+                       f"(process {pid} on this machine)")
+    return runfolder.Run(path, manifest, resumed=True)
+
+
+def new_manifest(config: ServeConfig, record: dict | None,
+                 stored: dict | None) -> dict:
+    """The manifest of a new server run, or the stored one taken over (resume)."""
+    record = dict(record or {})
+    settings = dataclasses.asdict(config)
+    if stored is None:
+        return runfolder.new_manifest(COMMAND, settings=settings,
+                                      argv=record.get("argv"),
+                                      options=record.get("options"))
+    manifest = dict(stored, **runfolder.environment())
+    manifest["settings"] = runfolder.json_value(settings)
+    manifest.setdefault("resumed", []).append(
+        {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": record.get("argv")})
+    manifest["state"] = dict(manifest["state"], status="running", error=None)
+    return manifest
+
+
 def make_server(agent: AgentServer, host: str = "127.0.0.1", port: int = 8000, *,
                 token: str | None = None) -> rpc.Server:
     """A hardened ``jaxflow.rpc.Server`` (threaded, defusedxml, size cap, token for
@@ -890,53 +987,69 @@ def make_server(agent: AgentServer, host: str = "127.0.0.1", port: int = 8000, *
 
 # -- command line ------------------------------------------------------------------
 
+#: Options that may be given anew beside --resume (besides the protocol's own,
+#: ``runfolder.PROTOCOL_OPTIONS``): where to listen, the token, the logging.
+FREE_OPTIONS = frozenset({"host", "port", "token", "verbose"})
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m agents.serve",
-        description="The TD3 agent as an XML-RPC server for the lab's client "
-        "(protocol A of TANK_PROTOCOL.md; Fan et al., arXiv 2003.03419).",
+        description=__doc__,
+        formatter_class=runfolder.HelpFormatter,
     )
     p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1; others need --token)")
+                   help="address to bind (others than loopback need --token)")
     p.add_argument("--port", type=int, default=8000, help="0 picks a free port")
     p.add_argument("--token", default=None,
                    help="shared token (HTTP basic-auth password); default "
-                   "$JAXFLOW_TOKEN")
-    p.add_argument("--run-dir", default="runs/serve",
-                   help="folder for config, checkpoints, records, metrics")
-    p.add_argument("--case", choices=sorted(CASES),
+                   "$JAXFLOW_TOKEN; never stored")
+    g = p.add_argument_group("run folder (the project's one run protocol)")
+    g.add_argument("--run-dir", default=None,
+                   help="a new (absent or empty) folder for config, checkpoints, "
+                   "records, metrics (default runs/serve-<time>)")
+    g.add_argument("--resume", default=None, metavar="DIR",
+                   help="serve the run folder DIR again (its checkpoints for the "
+                   "client's init(k)/restore(k)), with its stored settings; options "
+                   "typed beside it must equal the stored ones (but --host, --port, "
+                   "--token, --verbose)")
+    a = p.add_argument_group("agent")
+    a.add_argument("--case", choices=sorted(CASES),
                    help="the paper's tank case: I (Kalman, drag-lift), II (no "
                    "filter, drag-lift), III (Kalman, drag)")
-    p.add_argument("--filter", choices=FILTERS, default=None,
+    a.add_argument("--filter", choices=FILTERS, default=None,
                    help="default kalman (tank cases I, III)")
-    p.add_argument("--reward", choices=REWARDS, default=None,
+    a.add_argument("--reward", choices=REWARDS, default=None,
                    help="drag-lift: -sgn(Cd)Cd^2 - 0.1 Cl^2; drag: -sgn(Cd)Cd^2; "
-                   "power: eta with one action")
-    p.add_argument("--one-action", action="store_true",
+                   "power: eta with one action (default drag-lift)")
+    a.add_argument("--one-action", action="store_true",
                    help="one action a, sent as [-a, a] (implied by --reward power)")
-    p.add_argument("--calibration", default=None,
+    a.add_argument("--calibration", default=None,
                    help="the sensor's 6x6 calibration matrix (voltage payloads)")
-    p.add_argument("--eps-max", type=float, default=TANK_EPS_MAX)
-    p.add_argument("--c-f", type=float,
+    a.add_argument("--eps-max", type=float, default=TANK_EPS_MAX,
+                   help="largest rotation rate")
+    a.add_argument("--c-f", type=float,
                    default=skin_friction_coefficient(TANK_RE_D_SMALL),
                    help="skin friction of the control cylinders in eta")
-    p.add_argument("--cd0", type=float, default=0.0,
+    a.add_argument("--cd0", type=float, default=0.0,
                    help="Cd0 in eta (0: the published reward; 1.171: the paper's)")
-    p.add_argument("--explore-std", type=float, default=None,
+    a.add_argument("--explore-std", type=float, default=None,
                    help="exploration noise std (default 0.1; 0.01 for power)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--batch", type=int, default=512)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--capacity", type=int, default=1_000_000)
+    a.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    a.add_argument("--hidden", type=int, nargs="+", default=[256, 256],
+                   metavar="WIDTH", help="hidden layer widths")
+    a.add_argument("--batch", type=int, default=512, help="batch size")
+    a.add_argument("--lr", type=float, default=1e-4, help="learning rate")
+    a.add_argument("--capacity", type=int, default=1_000_000,
+                   help="replay buffer size")
     p.add_argument("--verbose", action="store_true", help="log every step")
     # The voltage mode's 0.5 rho U^2 D L: the published server divided by a 2 in
     # cylinder of 20 in span (L/D = 10); the defaults are DESIGN.md's tank (L = 9 D).
+    r = p.add_argument_group("the rig (voltage mode; default DESIGN.md's tank)")
     for name, unit in (("rho", "kg/m^3"), ("speed", "m/s, the towing speed U"),
                        ("diameter", "m, the main cylinder's D"),
                        ("span", "m, the submerged length L")):
-        p.add_argument(f"--{name}", type=float, default=None,
+        r.add_argument(f"--{name}", type=float, default=None,
                        help=f"{unit}, for the voltage mode's coefficients")
     return p
 
@@ -945,7 +1058,8 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
     """The ``ServeConfig`` of parsed options; a ``ValueError`` says what is wrong."""
     filt, rew = args.filter, args.reward
     if args.case is not None:
-        case_filter, case_reward = CASES[args.case]
+        case = CASES[args.case]
+        case_filter, case_reward = case["filter"], case["reward"]
         for name, given, implied in (("--filter", filt, case_filter),
                                      ("--reward", rew, case_reward)):
             if given is not None and given != implied:
@@ -957,7 +1071,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
     if args.calibration is not None and not Path(args.calibration).is_file():
         raise ValueError(f"--calibration: no file {args.calibration}")
     return ServeConfig(
-        run_dir=args.run_dir, filter=filt or "kalman", reward=rew or "drag-lift",
+        run_dir=str(args.run_dir), filter=filt or "kalman", reward=rew or "drag-lift",
         one_action=args.one_action, calibration=args.calibration,
         eps_max=args.eps_max, c_f=args.c_f, cd0=args.cd0,
         explore_std=args.explore_std, seed=args.seed, hidden=tuple(args.hidden),
@@ -973,13 +1087,48 @@ def facts_from_args(args):
     return facts.replace(**{k: v for k, v in given.items() if v is not None})
 
 
+def _scrubbed(argv: list[str]) -> list[str]:
+    """``argv`` without the token's value."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--token":
+            skip = True
+        elif not a.startswith("--token="):
+            out.append(a)
+    return out
+
+
+def resolve_args(parser: argparse.ArgumentParser, argv: list[str]):
+    """The options to serve with: as typed for a new run; for ``--resume DIR`` the
+    stored ones, with the free ones as typed now (a differing other one is an
+    error). Returns ``(args, resume)``."""
+    args = parser.parse_args(argv)
+    if args.resume is None:
+        if args.run_dir is None:
+            args.run_dir = str(Path("runs") / f"serve-{time.strftime('%Y%m%d-%H%M%S')}")
+        runfolder.check_new(args.run_dir, COMMAND)
+        return args, False
+    if args.run_dir is not None and Path(args.run_dir).resolve() != Path(
+            args.resume).resolve():
+        raise RunError("give --resume DIR or --run-dir DIR, not two folders")
+    run = open_run_dir(args.resume)
+    typed = runfolder.typed_options(parser, argv)
+    args = runfolder.check_resume_options(parser, run, args, typed, free=FREE_OPTIONS)
+    args.run_dir = args.resume
+    return args, True
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    token = args.token or os.environ.get("JAXFLOW_TOKEN") or None
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
+        args, resume = resolve_args(parser, argv)
+        token = args.token or os.environ.get("JAXFLOW_TOKEN") or None
         config = config_from_args(args)
         rpc.check_bind(args.host, token)
+        facts = facts_from_args(args)
     except ValueError as err:
         parser.error(str(err))
     # This module's logger only: the root's INFO would add jax's backend chatter.
@@ -989,27 +1138,37 @@ def main(argv: list[str] | None = None) -> None:
     log.addHandler(handler)
     log.setLevel(logging.INFO)
     log.propagate = False
+    options = {k: v for k, v in vars(args).items() if k != "token"}
     try:
-        agent = AgentServer(config, facts=facts_from_args(args))
-    except ValueError as err:  # a bad calibration file, a bad option value
-        parser.error(str(err))
-    try:
-        server = make_server(agent, args.host, args.port, token=token)
+        # Bind first, so a port in use leaves no run folder behind.
+        server = rpc.Server(args.host, args.port, token=token)
     except OSError as err:
         parser.error(f"cannot bind {args.host}:{args.port}: {err}")
+    try:
+        agent = AgentServer(config, facts=facts, resume=resume,
+                            record={"argv": _scrubbed(argv), "options": options})
+    except ValueError as err:  # a bad calibration file, a bad option value
+        server.server_close()
+        parser.error(str(err))
+    for name, fn in agent.methods().items():
+        server.register_function(fn, name)
     # A SIGTERM ends serve_forever through the finally below (a clean close).
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    log.info("run folder %s; filter %s, reward %s, %d action(s), explore std %g",
-             agent.run_dir, config.filter, config.reward, config.action_dim,
-             config.explore_std)
+    log.info("run folder %s%s; filter %s, reward %s, %d action(s), explore std %g",
+             agent.run_dir, " (resumed)" if resume else "", config.filter,
+             config.reward, config.action_dim, config.explore_std)
     print(f"agent server listening on http://{args.host}:{server.port}/", flush=True)
+    error = None
     try:
         server.serve_forever()
     except KeyboardInterrupt:
         pass
+    except Exception as err:
+        error = err
+        raise
     finally:
         server.server_close()
-        agent.close()
+        agent.close(error)
 
 
 if __name__ == "__main__":

@@ -520,11 +520,15 @@ def run_episode(
     hp: TD3Params,
     episode: int,
     on_chunk: Callable | None = None,
+    on_phase: Callable[[str], None] | None = None,
 ):
     """Act for one episode (chunk by chunk), store it and update; the host side.
 
-    ``episode`` is 0-based. Raises :class:`SolverBlowUp` before storing a blown-up
-    episode. Returns ``(carry, logs, critic_loss)``.
+    ``episode`` is 0-based. ``on_chunk(j, logs)`` follows each acting chunk;
+    ``on_phase("updates")`` comes just before the critic updates start (when they
+    run), so a progress display can say that the acting is over. Raises
+    :class:`SolverBlowUp` before storing a blown-up episode. Returns
+    ``(carry, logs, critic_loss)``.
     """
     cfg = trainer.config
     warm = episode < cfg.warmup_episodes
@@ -557,6 +561,8 @@ def run_episode(
         carry = trainer.store(carry, transitions)
     critic_loss = np.full(cfg.n_seeds, np.nan, np.float32)
     if not cfg.online and trainer.td3_config.ready(int(carry.buffer.size)):
+        if on_phase is not None:
+            on_phase("updates")
         carry, loss = update(trainer, carry, hp)
         critic_loss = host(loss)
     return carry, logs, critic_loss
@@ -650,6 +656,7 @@ def train_loop(
     metadata: dict | None = None,
     on_episode: Callable[[dict, EpisodeResult], None] | None = None,
     on_chunk: Callable | None = None,
+    on_phase: Callable[[str, int], None] | None = None,
     stop_after: int | None = None,
 ) -> dict:
     """Train from ``state`` (``{"carry", "episode", "history"}``) to ``n_episodes``.
@@ -660,6 +667,12 @@ def train_loop(
     deterministic policy, ``eval_key`` folded with the episode number) after every
     ``eval_every``-th episode and the last. ``stop_after`` ends early (for tests of
     resume). Returns the final state.
+
+    Progress hooks: ``on_chunk(phase, j, logs)`` after each compiled chunk (``phase``
+    ``"train"`` with that chunk's logs, or ``"eval"`` with None);
+    ``on_phase(phase, episode)`` (1-based episode) when a phase starts: ``"acting"``
+    before an episode's first chunk, ``"updates"`` before its critic updates,
+    ``"evaluation"`` before an evaluation.
     """
     if eval_every is not None and eval_every < 1:
         raise ValueError(f"eval_every must be None or >= 1, got {eval_every}")
@@ -676,12 +689,15 @@ def train_loop(
     while state["episode"] < stop:
         e = state["episode"]
         t0 = time.perf_counter()
+        if on_phase is not None:
+            on_phase("acting", e + 1)
         carry, logs, loss = run_episode(
             trainer,
             state["carry"],
             hp,
             e,
             on_chunk=None if on_chunk is None else partial(on_chunk, "train"),
+            on_phase=None if on_phase is None else partial(_phase_of, on_phase, e + 1),
         )
         evaluation = None
         if eval_every is not None and (
@@ -690,6 +706,8 @@ def train_loop(
             keys = seed_keys(
                 jax.random.fold_in(eval_key, e + 1), trainer.config.n_seeds
             )
+            if on_phase is not None:
+                on_phase("evaluation", e + 1)
             evaluation = evaluate(
                 trainer,
                 carry.agent,
@@ -710,6 +728,10 @@ def train_loop(
                 if jax.process_index() == 0:
                     checkpoint.save(run_dir, gathered, metadata=meta)
     return state
+
+
+def _phase_of(on_phase, episode, phase):
+    return on_phase(phase, episode)
 
 
 def restore_state(run_dir, template: dict) -> dict:

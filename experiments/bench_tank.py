@@ -10,12 +10,19 @@ of it, on this machine, with everything on loopback:
   callback + round trip) against that emulator, per step;
 * protocol A: an ``agents.serve`` request, in process and over HTTP, for the string
   and the voltage payload (6 x 100 volts).
+
+    python -m experiments.bench_tank [--steps 500] [--json PATH] [--no-progress]
+    python -m experiments.benchmark tank ...      (the same, among the benchmarks)
+
+A measurement: it prints a table and writes no run folder (``--json PATH`` also
+writes the numbers; ``--no-progress`` drops the "measuring ..." lines on stderr).
 """
 
 from __future__ import annotations
 
 import math
 import statistics
+import sys
 import tempfile
 import time
 import xmlrpc.client
@@ -144,12 +151,41 @@ def protocol_a(requests: int) -> dict:
     return out
 
 
+def add_arguments(p) -> None:
+    """``--steps``, ``--json PATH``, ``--no-progress`` (on ``p`` or a subparser)."""
+    from experiments import cli
+
+    p.add_argument(
+        "--steps", type=cli.positive_int, default=500,
+        help="calls (and requests) timed per measurement",
+    )
+    if not any(a.dest == "json" for a in p._actions):
+        p.add_argument("--json", type=cli.path, default=None, metavar="PATH",
+                       help="also write the results to PATH")
+    p.add_argument("--no-progress", action="store_true",
+                   help='no "measuring ..." lines on stderr')
+
+
+def build_parser():
+    from experiments import cli
+
+    p = cli.make_parser("python -m experiments.bench_tank", __doc__)
+    add_arguments(p)
+    return p
+
+
 def run(args) -> dict:
-    result = {
-        "io_callback": callback_overhead(args.steps),
-        "protocol_t": protocol_t(args.steps),
-        "protocol_a": protocol_a(args.steps),
-    }
+    progress = not getattr(args, "no_progress", False)
+    result = {}
+    for name, what, fn in (
+        ("io_callback", "the ordered io_callback", callback_overhead),
+        ("protocol_t", "protocol T against a lockstep emulator", protocol_t),
+        ("protocol_a", "protocol A requests to agents.serve", protocol_a),
+    ):
+        if progress:
+            print(f"measuring {what} ({args.steps} calls) ...", file=sys.stderr,
+                  flush=True)
+        result[name] = fn(args.steps)
     cb = result["io_callback"]["io_callback_us"]
     t = result["protocol_t"]
     print(f"ordered io_callback: {cb:.1f} us per call ({args.steps} calls)")
@@ -168,3 +204,19 @@ def run(args) -> dict:
             f"median, {s['p99_ms']:.2f} ms p99"
         )
     return result
+
+
+def main(argv=None) -> dict:
+    from experiments import cli, runs
+
+    parser = build_parser()
+    with cli.errors(parser):
+        args = parser.parse_args(argv)
+        runs.check_output_file(args.json, "--json")
+        result = run(args)
+        runs.write_output_json(args.json, result)
+    return result
+
+
+if __name__ == "__main__":
+    main()

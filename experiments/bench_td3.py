@@ -1,7 +1,7 @@
 """Benchmark: 1000 TD3 updates at batch 512 (issue 4, section 4).
 
     python -m experiments.bench_td3 --json runs/bench_td3.json
-    python -m experiments.benchmark td3 --json PATH    (once wired in)
+    python -m experiments.benchmark td3 --json PATH    (the same)
 
 Measures, in one process and so under the same load:
 
@@ -22,9 +22,7 @@ processes on a shared machine); the median is reported too.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import pathlib
 import platform
 import statistics
 import sys
@@ -38,29 +36,97 @@ import numpy as np
 from agents import buffer as replay
 from agents.td3 import TD3Config, TD3Params, make_td3, seed_keys, vmap_axes
 from agents.trainer import seed_vmapped_update
+from experiments import cli, runs
+from experiments.settings import SettingsError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add this benchmark's options to ``parser`` (for ``experiments.benchmark``)."""
-    parser.add_argument("--updates", type=int, default=1000)
-    parser.add_argument("--batch", type=int, default=512)
-    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    parser.add_argument("--obs-dim", type=int, default=2)
-    parser.add_argument("--action-dim", type=int, default=2)
-    parser.add_argument("--capacity", type=int, default=100_000)
-    parser.add_argument("--seeds", type=int, default=4, help="vmapped batch size")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--updates", type=cli.positive_int, default=1000, help="critic updates timed"
+    )
+    parser.add_argument(
+        "--batch", type=cli.positive_int, default=512, help="minibatch size"
+    )
+    parser.add_argument(
+        "--hidden",
+        type=cli.positive_int,
+        nargs="+",
+        default=[256, 256],
+        help="hidden layer widths of actor and critics",
+    )
+    parser.add_argument(
+        "--obs-dim", type=cli.positive_int, default=2, help="observation size"
+    )
+    parser.add_argument(
+        "--action-dim", type=cli.positive_int, default=2, help="action size"
+    )
+    parser.add_argument(
+        "--capacity",
+        type=cli.positive_int,
+        default=100_000,
+        help="transitions in each (full, random) replay buffer",
+    )
+    parser.add_argument(
+        "--seeds", type=cli.positive_int, default=4, help="vmapped batch of seeds"
+    )
+    parser.add_argument(
+        "--repeats", type=cli.positive_int, default=3, help="timed rounds"
+    )
     parser.add_argument("--no-sb3", action="store_true", help="skip SB3 even if found")
     parser.add_argument(
         "--sb3-threads",
-        type=int,
+        type=cli.positive_int,
         nargs="+",
         help="torch thread counts to time SB3 with; the fastest is the baseline "
         "(default: 1 and the CPU count, since torch's OpenMP threads collapse "
         "when the cores are shared)",
     )
-    parser.add_argument("--json", type=pathlib.Path, help="write the numbers here")
+    add_output_arguments(parser)
     return parser
+
+
+def add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--json`` and ``--no-progress``: a benchmark writes no run folder."""
+    g = parser.add_argument_group("output (a benchmark: no run folder)")
+    g.add_argument(
+        "--json",
+        type=cli.path,
+        default=None,
+        metavar="PATH",
+        help="also write the results to PATH",
+    )
+    g.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress lines (the timing rounds on stderr)",
+    )
+
+
+def buffer_bytes(args: argparse.Namespace) -> int:
+    """Memory of the benchmark's replay buffers: one for the single seed, one per
+    vmapped seed, and SB3's (float32 obs, next obs, action, reward, two flags)."""
+    per = 4 * (2 * args.obs_dim + args.action_dim + 1) + 2
+    buffers = 1 + args.seeds + (0 if args.no_sb3 else 1)
+    return buffers * args.capacity * per
+
+
+def check(args: argparse.Namespace) -> None:
+    """Refuse, before anything is computed, a batch the buffers cannot fill and
+    buffers this machine cannot hold (one :class:`SettingsError` or ``RunError``
+    line)."""
+    if args.batch > args.capacity:
+        raise SettingsError(
+            f"--batch {args.batch} is more than the {args.capacity} transitions a "
+            "buffer holds (--capacity): no minibatch can be drawn"
+        )
+    sb3 = "" if args.no_sb3 else ", SB3's"
+    n = 1 + args.seeds + (0 if args.no_sb3 else 1)
+    runs.check_memory(
+        buffer_bytes(args),
+        f"{n} replay buffers of {args.capacity} transitions (one seed, "
+        f"{args.seeds} vmapped{sb3})",
+    )
 
 
 def _dense_flops(m: int, shapes: list[tuple[int, int]]) -> tuple[int, int]:
@@ -103,8 +169,17 @@ def update_flops(config: TD3Config) -> dict:
     }
 
 
+#: ``--no-progress`` silences the timing rounds' lines (set by :func:`run`).
+_QUIET = False
+
+
 def _log(msg: str) -> None:
-    print(f"[bench_td3 {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+    if not _QUIET:
+        print(
+            f"[bench_td3 {time.strftime('%H:%M:%S')}] {msg}",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def _time_rounds(fns: dict, repeats: int) -> dict:
@@ -239,7 +314,10 @@ def make_sb3(config: TD3Config, n_updates: int):
 
 
 def run(args: argparse.Namespace) -> dict:
-    """Run the benchmark, print a summary and return the numbers."""
+    """Run the benchmark, print a summary and return the numbers (``--json`` is
+    written by the entry points)."""
+    global _QUIET
+    _QUIET = bool(getattr(args, "no_progress", False))
     config = TD3Config(
         obs_dim=args.obs_dim,
         action_dim=args.action_dim,
@@ -337,9 +415,6 @@ def run(args: argparse.Namespace) -> dict:
         >= 0.9,
     }
     _print(results)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
     return results
 
 
@@ -381,13 +456,18 @@ def _print(r: dict) -> None:
     )
 
 
+def build_parser() -> argparse.ArgumentParser:
+    return add_arguments(cli.make_parser("python -m experiments.bench_td3", __doc__))
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m experiments.bench_td3",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    run(add_arguments(parser).parse_args(argv))
+    parser = build_parser()
+    with cli.errors(parser):
+        args = parser.parse_args(argv)
+        runs.check_output_file(args.json, "--json")
+        check(args)
+        results = run(args)
+        runs.write_output_json(args.json, results)
     return 0
 
 

@@ -1,20 +1,31 @@
 """Benchmarks that measure and print (targets live here and in BENCHMARKS.md).
 
-python -m experiments.benchmark solver --json solver.json
-python -m experiments.benchmark td3 --json td3.json
-python -m experiments.benchmark train --json train.json
+    python -m experiments.benchmark solver --json solver.json
+    python -m experiments.benchmark solver --cells-per-d 32 --immersion bdim
+    python -m experiments.benchmark env --json env.json
+    python -m experiments.benchmark td3 --json td3.json
+    python -m experiments.benchmark train --json train.json
+    python -m experiments.benchmark tank --json tank.json
+
+Each subcommand prints its numbers and targets (and writes ``--json``); none writes a
+run folder. ``solver``, ``env`` and ``train`` build a flow and take the flow options
+(``--preset``, ``--cells-per-d``, ``--re``, ``--domain``, ``--immersion``, ``--dt``);
+``python -m experiments.benchmark SUBCOMMAND --help`` lists each one's options.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import os
 import pathlib
 import platform
 import time
 
 import numpy as np
+
+from experiments import cli, runs
+from experiments.settings import SettingsError
 
 
 def machine() -> dict:
@@ -84,8 +95,8 @@ def bench_env(args) -> dict:
     from jaxflow.envs.cylinders import CylinderEnv, CylinderTask
     from jaxflow.solver import initial_state, make_rollout
 
-    task = CylinderTask()
-    cfg = task.flow
+    cfg = _flow(args)
+    task = CylinderTask(flow=cfg)
     wake = initial_state(cfg, perturbation=0.1)
     env = CylinderEnv(task, wake, np.zeros(2))
     n_actions = args.actions
@@ -146,13 +157,19 @@ def time_solver(cfg, n: int, repeats: int) -> dict:
     return {"compile_s": compile_s, "step_s": single, "batch4_per_env_s": per_env}
 
 
-def bench_solver(args) -> dict:
-    from jaxflow.config import paper
+def _flow(args):
+    """The flow the options ask for (the default dt rule of ``momentum_balance``)."""
+    from experiments.momentum_balance import flow_config
 
-    cfg = paper()
+    return flow_config(args.preset, args.cells_per_d, cli.flow_changes(args))
+
+
+def bench_solver(args) -> dict:
+    cfg = _flow(args)
     grid = cfg.grid
     bare = time_bare_poisson(grid.nx, grid.ny)
     result = {
+        "flow": cfg.to_dict(),
         "grid": [grid.nx, grid.ny],
         "dtype": cfg.dtype,
         "steps_timed": args.steps,
@@ -161,18 +178,25 @@ def bench_solver(args) -> dict:
         "machine": machine(),
     }
     print(
-        f"solver, paper grid {grid.nx} x {grid.ny}, float32; bare rFFT Poisson "
-        f"solve {bare * 1e3:.3f} ms"
+        f"solver, {cfg.name} grid {grid.nx} x {grid.ny} ({cfg.cells_per_d} cells/D, "
+        f"Re {cfg.re:g}, dt {cfg.dt:g}), {cfg.dtype}; bare rFFT Poisson solve "
+        f"{bare * 1e3:.3f} ms"
     )
     # The default body treatment first, then the zeroth-order blend it replaced, each
-    # with Lily-Pad's two projections and with the lagged pressure.
-    other = "brinkman" if cfg.immersion == "bdim" else "bdim"
+    # with Lily-Pad's two projections and with the lagged pressure; with --immersion
+    # only that treatment's two.
     schemes = [
         (f"heun, {cfg.immersion} (default)", 2, cfg.immersion),
         (f"heun, {cfg.immersion}, lagged pressure", 1, cfg.immersion),
-        (f"heun, {other}", 2, other),
-        (f"heun, {other}, lagged pressure", 1, other),
     ]
+    if args.immersion is None:
+        other = "brinkman" if cfg.immersion == "bdim" else "bdim"
+        schemes += [
+            (f"heun, {other}", 2, other),
+            (f"heun, {other}, lagged pressure", 1, other),
+        ]
+    else:
+        schemes[0] = (f"heun, {cfg.immersion}", 2, cfg.immersion)
     for label, projections, immersion in schemes:
         m = time_solver(
             cfg.replace(projections=projections, immersion=immersion),
@@ -213,6 +237,59 @@ def bench_solver(args) -> dict:
     return result
 
 
+#: ``train``'s flow options and the ``flow_control.Settings`` field each one sets.
+TRAIN_FLOW_FIELDS = {
+    "re": "re",
+    "domain": "domain",
+    "immersion": "immersion",
+    "dt": "dt",
+}
+
+
+def train_settings(args):
+    """The main job's settings (``experiments.flow_control.Settings``), checked with
+    its flow before anything is computed; one :class:`SettingsError` line."""
+    from experiments.flow_control import Settings
+
+    if args.compare_episodes < 2:
+        raise SettingsError(
+            f"--compare-episodes must be >= 2 (episode 1 compiles), got "
+            f"{args.compare_episodes}"
+        )
+    if args.episodes < args.compare_episodes:
+        raise SettingsError(
+            f"--episodes {args.episodes} must be >= --compare-episodes "
+            f"{args.compare_episodes} (the cost ratio compares episodes 2-"
+            f"{args.compare_episodes} of both runs)"
+        )
+    fields = {f.name for f in dataclasses.fields(Settings)}
+    changes = dict(
+        preset=args.preset,
+        projections=args.projections,
+        t_end=args.t_end,
+        cells_per_d=args.cells_per_d,
+        seeds=args.seeds,
+        episodes=args.episodes,
+    )
+    for dest, name in TRAIN_FLOW_FIELDS.items():
+        value = getattr(args, dest)
+        if value is None:
+            continue
+        if name not in fields:
+            raise SettingsError(
+                f"--{dest}: the main job's settings (experiments.flow_control) have "
+                f"no {name!r} yet"
+            )
+        changes[name] = value
+    try:
+        settings = Settings(**changes)
+        if hasattr(settings, "flow_config"):
+            settings.flow_config()
+    except ValueError as err:
+        raise SettingsError(str(err).strip().splitlines()[0]) from None
+    return settings
+
+
 def bench_train(args) -> dict:
     """The main job's wall time: ``--seeds`` vmapped seeds x ``--episodes`` episodes of
     the paper's drag task, and the per-seed cost of those seeds against one seed over
@@ -224,22 +301,15 @@ def bench_train(args) -> dict:
     """
     import tempfile
 
-    from experiments.flow_control import Settings, read_metrics, run
+    from experiments.flow_control import read_metrics, run
 
-    base = Settings(
-        preset=args.preset,
-        projections=args.projections,
-        t_end=args.t_end,
-        cells_per_d=args.cells_per_d,
-    )
-    if args.compare_episodes < 2:
-        raise SystemExit("--compare-episodes must be >= 2 (episode 1 compiles)")
+    base = train_settings(args)
 
     def timed(seeds, episodes):
         with tempfile.TemporaryDirectory() as tmp:
             s = base.replace(seeds=seeds, episodes=episodes)
             t0 = time.perf_counter()
-            run(s, pathlib.Path(tmp) / "run", progress=False)
+            run(s, pathlib.Path(tmp) / "run", progress=not args.no_progress)
             total = time.perf_counter() - t0
             rows = read_metrics(pathlib.Path(tmp) / "run" / "metrics.csv")
         per_episode = [r["wall_s"] for r in rows if r["seed"] == 0]
@@ -247,11 +317,15 @@ def bench_train(args) -> dict:
 
     print(f"train: {args.preset}, projections {args.projections}, t_end {args.t_end}")
     one_total, one = timed(1, args.compare_episodes)
-    print(f"  1 seed, {args.compare_episodes} episodes: {one_total:.1f} s "
-          f"(episodes {[round(x, 1) for x in one]})")
+    print(
+        f"  1 seed, {args.compare_episodes} episodes: {one_total:.1f} s "
+        f"(episodes {[round(x, 1) for x in one]})"
+    )
     many_total, many = timed(args.seeds, args.episodes)
-    print(f"  {args.seeds} seeds, {args.episodes} episodes: {many_total:.1f} s "
-          f"= {many_total / 60:.2f} min (episodes {[round(x, 1) for x in many]})")
+    print(
+        f"  {args.seeds} seeds, {args.episodes} episodes: {many_total:.1f} s "
+        f"= {many_total / 60:.2f} min (episodes {[round(x, 1) for x in many]})"
+    )
     k = args.compare_episodes
     ratio = float((np.mean(many[1:k]) / args.seeds) / np.mean(one[1:k]))
     # Ten episodes: the measured ones, and the rest at the mean of episodes 2 and on.
@@ -276,68 +350,155 @@ def bench_train(args) -> dict:
         },
         "machine": machine(),
     }
-    print(f"  {args.seeds} seeds x 10 episodes ({measured}): {ten:.0f} s "
-          f"= {ten / 60:.1f} min")
-    print(f"  per-seed cost of {args.seeds} vmapped seeds / 1 seed (episodes 2-{k}): "
-          f"{ratio:.3f}")
+    print(
+        f"  {args.seeds} seeds x 10 episodes ({measured}): {ten:.0f} s "
+        f"= {ten / 60:.1f} min"
+    )
+    print(
+        f"  per-seed cost of {args.seeds} vmapped seeds / 1 seed (episodes 2-{k}): "
+        f"{ratio:.3f}"
+    )
     for name, ok in result["targets"].items():
         print(f"  target {name}: {'met' if ok else 'NOT met'}")
     return result
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.benchmark")
-    sub = p.add_subparsers(dest="what", required=True)
-    s = sub.add_parser("solver", help="flow solver on the paper grid")
-    s.add_argument("--steps", type=int, default=160)
-    s.add_argument("--repeats", type=int, default=5)
-    s.add_argument("--json", type=pathlib.Path)
-    e = sub.add_parser("env", help="environment step against bare solver steps")
-    e.add_argument("--actions", type=int, default=25)
-    e.add_argument("--repeats", type=int, default=3)
-    e.add_argument("--json", type=pathlib.Path)
+def _subparser(sub, name: str, help: str, description: str):
+    return sub.add_parser(
+        name,
+        help=help,
+        description=description,
+        formatter_class=cli.HelpFormatter,
+    )
+
+
+def build_parser():
+    from experiments.bench_td3 import add_output_arguments
+    from jaxflow.envs.cylinders import PRESETS
+
+    p = cli.make_parser("python -m experiments.benchmark", __doc__)
+    sub = p.add_subparsers(dest="what", required=True, metavar="SUBCOMMAND")
+    s = _subparser(
+        sub,
+        "solver",
+        "flow solver on the paper grid",
+        "Compile time, steps per second (one flow and a vmapped batch of 4) and the "
+        "step against a bare rFFT Poisson solve, for each body treatment with two "
+        "projections and with the lagged pressure (only --immersion's if given).",
+    )
+    cli.add_flow_arguments(s, presets=PRESETS)
+    s.add_argument(
+        "--steps", type=cli.positive_int, default=160, help="solver steps timed"
+    )
+    s.add_argument(
+        "--repeats", type=cli.positive_int, default=5, help="timed calls (best kept)"
+    )
+    add_output_arguments(s)
+    e = _subparser(
+        sub,
+        "env",
+        "environment step against bare solver steps",
+        "One environment step (its 16 solver steps, observation, reward) against "
+        "the 16 bare solver steps.",
+    )
+    cli.add_flow_arguments(e, presets=PRESETS)
+    e.add_argument(
+        "--actions", type=cli.positive_int, default=25, help="environment steps timed"
+    )
+    e.add_argument(
+        "--repeats", type=cli.positive_int, default=3, help="timed calls (best kept)"
+    )
+    add_output_arguments(e)
     try:
         from experiments import bench_td3
     except ImportError:
         bench_td3 = None
     if bench_td3 is not None:
-        t = sub.add_parser("td3", help="TD3: 1000 updates at batch 512")
+        t = _subparser(
+            sub,
+            "td3",
+            "TD3: 1000 updates at batch 512",
+            "The same as python -m experiments.bench_td3.",
+        )
         bench_td3.add_arguments(t)
-        if not any(a.dest == "json" for a in t._actions):
-            t.add_argument("--json", type=pathlib.Path)
-    tr = sub.add_parser("train", help="the main job: seeds x episodes, and 1 seed")
-    tr.add_argument("--seeds", type=int, default=5)
-    tr.add_argument("--episodes", type=int, default=10)
-    tr.add_argument("--compare-episodes", type=int, default=3)
-    tr.add_argument("--preset", default="paper")
-    tr.add_argument("--projections", type=int, default=2)
-    tr.add_argument("--t-end", type=float, default=130.0)
-    tr.add_argument("--cells-per-d", type=int, default=24)
-    tr.add_argument("--json", type=pathlib.Path)
-    tk = sub.add_parser("tank", help="the tank link's cost per control step")
-    tk.add_argument("--steps", type=int, default=500)
-    tk.add_argument("--json", type=pathlib.Path)
-    args = p.parse_args(argv)
-    for name in ("repeats", "steps", "actions", "updates", "batch", "seeds",
-                 "capacity", "episodes"):
-        value = getattr(args, name, None)
-        if value is not None and value < 1:
-            p.error(f"--{name} must be >= 1, got {value}")
-    if args.what == "solver":
-        result = bench_solver(args)
-    elif args.what == "env":
-        result = bench_env(args)
-    elif args.what == "train":
-        result = bench_train(args)
-    elif args.what == "tank":
-        from experiments import bench_tank
+    tr = _subparser(
+        sub,
+        "train",
+        "the main job: seeds x episodes, and 1 seed",
+        "The main job's wall time: --seeds vmapped seeds x --episodes episodes of "
+        "the drag task, and the per-seed cost of those seeds against one seed over "
+        "the first --compare-episodes episodes, measured in the same process.",
+    )
+    cli.add_flow_arguments(tr, presets=PRESETS)
+    tr.add_argument(
+        "--seeds", type=cli.positive_int, default=5, help="vmapped seeds of the job"
+    )
+    tr.add_argument(
+        "--episodes", type=cli.positive_int, default=10, help="episodes of the job"
+    )
+    tr.add_argument(
+        "--compare-episodes",
+        type=cli.positive_int,
+        default=3,
+        help="episodes of the one-seed run the cost ratio compares (>= 2)",
+    )
+    tr.add_argument(
+        "--projections",
+        type=int,
+        choices=(1, 2),
+        default=2,
+        help="2: Lily-Pad's Heun; 1: the lagged pressure",
+    )
+    tr.add_argument(
+        "--t-end", type=float, default=130.0, help="episode end, D/U (the paper's)"
+    )
+    add_output_arguments(tr)
+    tk = _subparser(
+        sub,
+        "tank",
+        "the tank link's cost per control step",
+        "The tank link's io_callback, protocol T round trip and protocol A request "
+        "costs (experiments.bench_tank).",
+    )
+    tk.add_argument(
+        "--steps", type=cli.positive_int, default=500, help="calls timed per measure"
+    )
+    add_output_arguments(tk)
+    return p
 
-        result = bench_tank.run(args)
-    else:
-        result = bench_td3.run(args)
-    if getattr(args, "json", None):
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+
+def _chosen(parser, what: str):
+    """The subcommand's parser (its errors name it: ``... benchmark solver: error``)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices[what]
+    return parser
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    with cli.errors(_chosen(parser, args.what)):
+        runs.check_output_file(args.json, "--json")
+        if args.what in ("solver", "env"):
+            _flow(args)  # a flow the options cannot build is refused here
+        if args.what == "solver":
+            result = bench_solver(args)
+        elif args.what == "env":
+            result = bench_env(args)
+        elif args.what == "train":
+            train_settings(args)
+            result = bench_train(args)
+        elif args.what == "tank":
+            from experiments import bench_tank
+
+            result = bench_tank.run(args)
+        else:
+            from experiments import bench_td3
+
+            bench_td3.check(args)
+            result = bench_td3.run(args)
+        runs.write_output_json(args.json, result)
     return result
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import math
 import pathlib
 import sys
 import time
@@ -33,26 +34,23 @@ from experiments.settings import SettingsError
 MIN_CELLS_PER_D = 8
 
 
-class HelpFormatter(
-    argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter
-):
-    """The module docstring as written, and every option's default (unless its help
-    already says it)."""
-
-    def _get_help_string(self, action):
-        text = action.help or ""
-        if "default" in text or action.default in (None, False, argparse.SUPPRESS):
-            return text
-        return super()._get_help_string(action)
+#: The module docstring as written, and every option's default (agents.runfolder's,
+#: the one ``--help`` of every command, agents.serve's too).
+HelpFormatter = runs.HelpFormatter
 
 
 def make_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
+    # allow_abbrev off: a retired flag (``--cells``) must be refused, not taken as a
+    # prefix of its successor (``--cells-per-d``)
     return argparse.ArgumentParser(
-        prog=prog, description=description, formatter_class=HelpFormatter
+        prog=prog,
+        description=description,
+        formatter_class=HelpFormatter,
+        allow_abbrev=False,
     )
 
 
-# -- value parsers --------------------------------------------------------------------
+# -- value parsers ---------------------------------------------------------------------
 
 
 def domain(text: str) -> tuple[float, float]:
@@ -68,30 +66,26 @@ def domain(text: str) -> tuple[float, float]:
     return length, height
 
 
-def int_list(text: str) -> tuple[int, ...]:
-    """``16,24,32`` -> ``(16, 24, 32)``."""
+def _number_list(text: str, kind: type, what: str) -> tuple:
     try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
+        values = tuple(kind(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"expected a comma list of integers, got {text!r}"
+            f"expected a comma list of {what}, got {text!r}"
         ) from None
     if not values:
         raise argparse.ArgumentTypeError("an empty list")
     return values
+
+
+def int_list(text: str) -> tuple[int, ...]:
+    """``16,24,32`` -> ``(16, 24, 32)``."""
+    return _number_list(text, int, "integers")
 
 
 def float_list(text: str) -> tuple[float, ...]:
     """``0,2.5,5`` -> ``(0.0, 2.5, 5.0)``."""
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a comma list of numbers, got {text!r}"
-        ) from None
-    if not values:
-        raise argparse.ArgumentTypeError("an empty list")
-    return values
+    return _number_list(text, float, "numbers")
 
 
 def cells_per_d(text: str) -> int:
@@ -133,7 +127,7 @@ def positive_int(text: str) -> int:
     return value
 
 
-# -- the convention's options ---------------------------------------------------------
+# -- the convention's options ----------------------------------------------------------
 
 
 def add_run_arguments(
@@ -239,6 +233,78 @@ def add_flow_arguments(
     )
 
 
+#: Below the stability limit by this factor when the time step is scaled.
+DT_SAFETY = 0.8
+#: The paper's control interval (Fan et al., Table 1: 16 steps of 0.0075 D/U).
+ACTION_INTERVAL = 0.12
+
+
+def _paper_step() -> tuple[float, int]:
+    """The paper's time step and the resolution it belongs to (the FlowConfig
+    defaults, Fan et al. Table 1: 0.0075 D/U at 24 cells per D)."""
+    from jaxflow.config import FlowConfig
+
+    fields = {f.name: f.default for f in dataclasses.fields(FlowConfig)}
+    return fields["dt"], fields["cells_per_d"]
+
+
+def _round_down(x: float, digits: int = 3) -> float:
+    """``x`` rounded down to ``digits`` significant digits (0.019748 -> 0.0197)."""
+    q = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return round(math.floor(x / q * (1 + 1e-12)) * q, 12)
+
+
+def default_dt(make, changes: dict, *, interval: float | None = None) -> float:
+    """The time step of a flow whose ``--dt`` was not given.
+
+    At the paper's 24 cells per D the paper's 0.0075 D/U (where it is stable: not
+    with rotation rates above 5). Elsewhere the paper's step
+    scaled with the cell, ``0.0075 * 24 / n``, but at most 0.8 times the stability
+    limit of that flow (its resolution, Re and largest rotation rate;
+    ``FlowConfig.max_stable_dt``); then, with ``interval`` (a control interval in D/U),
+    shortened to ``interval / k`` for the smallest whole ``k``, else rounded down to
+    three significant digits (0.0197 at 8 cells per D with |eps| <= 5, 0.00475 at 32).
+    ``make(**changes)`` builds the flow (``changes`` holds ``cells_per_d``).
+    """
+    paper_dt, paper_cells = _paper_step()
+    n = int(changes.get("cells_per_d", paper_cells))
+    try:
+        limit = make(**{**changes, "dt": 1e-9}).max_stable_dt
+    except ValueError as err:
+        raise SettingsError(str(err)) from None
+    if n == paper_cells and paper_dt <= limit:
+        return paper_dt
+    raw = min(paper_dt * paper_cells / n, DT_SAFETY * limit)
+    if interval is not None:
+        return interval / math.ceil(interval / raw - 1e-9)
+    return _round_down(raw)
+
+
+def steps_per_interval(dt: float, interval: float = ACTION_INTERVAL) -> int:
+    """Whole solver steps in one control interval; a ``dt`` that does not divide it
+    is one :class:`SettingsError` line naming a ``dt`` that does."""
+    steps = interval / dt
+    if abs(steps - round(steps)) > 1e-6 * steps:
+        k = max(1, round(steps))
+        raise SettingsError(
+            f"dt = {dt:g}: the control interval of {interval:g} D/U (the paper's) is "
+            f"{steps:.3f} steps of it, not a whole number; give dt = {interval:g}/k, "
+            f"e.g. {interval / k:.6g}"
+        )
+    return round(steps)
+
+
+def build_flow(make, changes: dict, *, interval: float | None = None):
+    """``make(**changes)`` with :func:`default_dt` unless ``changes`` has a ``dt``;
+    a refused flow is one :class:`SettingsError` line."""
+    if changes.get("dt") is None:
+        changes = {**changes, "dt": default_dt(make, changes, interval=interval)}
+    try:
+        return make(**changes)
+    except ValueError as err:
+        raise SettingsError(str(err)) from None
+
+
 def flow_changes(args) -> dict:
     """The ``FlowConfig`` changes the flow options ask for (unset ones left out)."""
     changes = {}
@@ -253,7 +319,7 @@ def flow_changes(args) -> dict:
     return changes
 
 
-# -- errors ---------------------------------------------------------------------
+# -- errors ----------------------------------------------------------------------------
 
 
 def user_errors() -> tuple[type[BaseException], ...]:

@@ -4,6 +4,7 @@
     python -m experiments.drag_reduction --seeds 5 --run-dir runs/drag-paper
     python -m experiments.drag_reduction --resume runs/drag-paper
     python -m experiments.drag_reduction --case I --sensor-noise 0.5 --seeds 5
+    python -m experiments.drag_reduction --cells-per-d 32 --eval-every 1
 
 Fan et al. (arXiv 2003.03419), Sec. 3.1 and Table 1: from the developed wake at t = 80
 D/U, every 0.12 D/U the agent observes the main cylinder's (Cd, Cl) and sets the two
@@ -13,109 +14,185 @@ without the Kalman filter, as the published simulation ran. ``--case`` sets the 
 and the filter as the paper's cases do (I: -sgn(Cd) Cd^2 - 0.1 Cl^2 with the filter,
 II: the same without, III: -sgn(Cd) Cd^2 with the filter).
 
+The time step is the paper's 0.0075 D/U at 24 cells per D; at other resolutions
+(``--cells-per-d 32``) it follows the stability limit, ``0.12 / k`` for the smallest
+whole ``k`` under ``min(0.0075 x 24 / n, 0.8 x the limit)``, so that a control
+interval stays 0.12 D/U of whole steps (``--dt`` must divide it too). Every
+per-episode number is a mean over the late window ``t >= t_start + t_settle``
+(``--t-settle``, 5 D/U); an episode that ends before it is refused.
+
 All seeds train as one vmapped program (sharded over the devices when there are
-several); the run folder holds config.json, metrics.csv, traces/, the checkpoint of
-every episode, summary.json and the figures. A killed run continues bit for bit with
-``--resume RUN_DIR``.
+several); the run folder (one run protocol, ``experiments.runs``) holds the manifest
+config.json, metrics.csv, traces/, the checkpoint of every episode, summary.json and
+the figures. A killed run continues bit for bit with ``--resume RUN_DIR`` (options
+typed beside it must equal the stored ones; a finished run has its summary and
+figures rewritten, nothing computed). ``--eval-every K`` evaluates the deterministic
+policy after every K-th episode and the last, with its late-window Cd, Cl, eps1,
+eps2 in metrics.csv (``eval_*``) and summary.json.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import pathlib
 import sys
-import time
+
+from experiments import cli, runs
+
+COMMAND = "experiments.drag_reduction"
+#: Options that may differ on ``--resume`` (how the run is executed, not what).
+FREE = ("distributed", "stop_after")
 
 
-def add_common_arguments(p: argparse.ArgumentParser, *, episodes: int = 10):
-    """Options shared by the flow-control experiments."""
-    p.add_argument(
-        "--preset",
-        default="paper",
-        help="flow preset: paper (g/D 0.025) or published_code (g/D 0.2)",
-    )
-    p.add_argument("--cells-per-d", type=int, default=24)
-    p.add_argument(
+def add_common_arguments(
+    p: argparse.ArgumentParser, *, episodes: int = 10, explore_std: float = 0.1
+):
+    """Options shared by the flow-control experiments (the run folder's too)."""
+    from jaxflow.envs.cylinders import PRESETS
+
+    cli.add_flow_arguments(p, presets=PRESETS)
+    g = p.add_argument_group("task")
+    g.add_argument(
         "--projections",
         type=int,
+        choices=(1, 2),
         default=2,
-        help="2: Lily-Pad's Heun (default); 1: the faster lagged pressure",
+        help="2: Lily-Pad's Heun; 1: the faster lagged pressure",
     )
-    p.add_argument("--t-start", type=float, default=80.0)
-    p.add_argument(
-        "--t-end",
+    g.add_argument(
+        "--t-start",
         type=float,
-        default=130.0,
-        help="end of each episode in D/U (short for smoke runs)",
+        default=80.0,
+        help="control starts from the developed wake here, D/U (cached; at least one "
+        "time step)",
     )
-    p.add_argument(
+    g.add_argument(
+        "--t-end", type=float, default=130.0, help="end of each episode, D/U"
+    )
+    g.add_argument(
+        "--t-settle",
+        type=float,
+        default=5.0,
+        help="D/U after the start before the late window, over which every "
+        "per-episode mean is taken (t >= t_start + t_settle)",
+    )
+    g.add_argument(
         "--sensor-noise",
         type=float,
         default=0.0,
         help="std of Gaussian noise added to the observed (Cd, Cl)",
     )
-    p.add_argument("--eps-max", type=float, default=5.0)
-    p.add_argument("--episodes", type=int, default=episodes)
-    p.add_argument("--seeds", type=int, default=1, help="seeds trained at once")
-    p.add_argument("--seed", type=int, default=0, help="base seed; seed i: fold_in")
-    p.add_argument(
-        "--eval-every",
-        type=int,
-        default=None,
-        help="evaluate the deterministic policy every K episodes",
+    g.add_argument(
+        "--eps-max", type=float, default=5.0, help="largest rotation rate (<= 5)"
     )
-    p.add_argument(
+    g = p.add_argument_group("learning")
+    g.add_argument(
+        "--episodes", type=cli.positive_int, default=episodes, help="episodes"
+    )
+    g.add_argument(
+        "--seeds", type=cli.positive_int, default=1, help="seeds trained at once"
+    )
+    g.add_argument("--seed", type=int, default=0, help="base seed; seed i: fold_in")
+    g.add_argument(
+        "--eval-every",
+        type=cli.positive_int,
+        default=None,
+        metavar="K",
+        help="evaluate the deterministic policy after every K-th episode and the "
+        "last (default: never)",
+    )
+    g.add_argument(
         "--chunk",
-        type=int,
+        type=cli.positive_int,
         default=None,
         help="actions per compiled call (default: about 5 s of work on a 2-core CPU)",
     )
-    p.add_argument("--updates", type=int, default=1000)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--batch", type=int, default=512)
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--run-dir", type=pathlib.Path, default=None)
-    p.add_argument("--resume", type=pathlib.Path, default=None, metavar="RUN_DIR")
-    p.add_argument(
-        "--reference",
-        type=pathlib.Path,
-        default=None,
-        help="static sweep folder (default runs/sweep-<preset>)",
+    g.add_argument(
+        "--updates", type=cli.positive_int, default=1000, help="critic updates"
     )
-    p.add_argument("--json", type=pathlib.Path, default=None)
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument(
+    g.add_argument("--lr", type=float, default=1e-4, help="learning rate")
+    g.add_argument(
+        "--batch",
+        type=cli.positive_int,
+        default=512,
+        help="batch per update (at most the run's transitions)",
+    )
+    g.add_argument(
+        "--hidden",
+        type=cli.positive_int,
+        nargs="+",
+        default=[256, 256],
+        metavar="WIDTH",
+        help="hidden layer widths",
+    )
+    g.add_argument(
+        "--explore-std",
+        type=float,
+        default=explore_std,
+        help="std of the Gaussian exploration noise on the action",
+    )
+    g = p.add_argument_group("reference and execution")
+    g.add_argument(
+        "--reference",
+        type=cli.path,
+        default=None,
+        metavar="SWEEP_DIR",
+        help="static sweep folder of the same flow (default runs/sweep-<preset>; "
+        "none: two static runs measure Cd0 and the corner point)",
+    )
+    g.add_argument(
         "--distributed",
         action="store_true",
         help="jax.distributed.initialize() first (multi-host runs)",
     )
-    p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
+    g.add_argument(
+        "--stop-after", type=cli.positive_int, default=None, help=argparse.SUPPRESS
+    )
+    cli.add_run_arguments(p, run_dir_default="runs/<reward>-<preset>-<time>")
     return p
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.drag_reduction",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    from jaxflow.envs.cylinders import CASES, FILTERS
+
+    p = cli.make_parser("python -m experiments.drag_reduction", __doc__)
     add_common_arguments(p)
-    p.add_argument("--case", default=None, help="I, II or III (reward and filter)")
-    p.add_argument("--reward", default=None, help="drag (default) or drag-lift")
-    p.add_argument("--filter", default=None, help="none (default) or kalman")
-    p.add_argument("--explore-std", type=float, default=0.1)
+    g = p.add_argument_group("reward and filter")
+    g.add_argument(
+        "--case",
+        choices=tuple(CASES),
+        default=None,
+        help="the paper's case: sets the reward and the filter",
+    )
+    g.add_argument(
+        "--reward",
+        choices=("drag", "drag-lift"),
+        default=None,
+        help="drag: -sgn(Cd) Cd^2; drag-lift: minus 0.1 Cl^2 (default drag; the "
+        "power task is python -m experiments.power_gain)",
+    )
+    g.add_argument(
+        "--filter",
+        choices=FILTERS,
+        default=None,
+        help="Kalman filter on the observation (default none)",
+    )
     return p
 
 
 def common_settings(args) -> dict:
+    domain = getattr(args, "domain", None)
     return dict(
         preset=args.preset,
         cells_per_d=args.cells_per_d,
+        re=args.re,
+        domain=None if domain is None else tuple(domain),
+        immersion=args.immersion,
+        dt=args.dt,
         projections=args.projections,
         t_start=args.t_start,
         t_end=args.t_end,
+        t_settle=args.t_settle,
         sensor_noise=args.sensor_noise,
         eps_max=args.eps_max,
         episodes=args.episodes,
@@ -131,6 +208,15 @@ def common_settings(args) -> dict:
     )
 
 
+def check_before_computing(settings, args) -> None:
+    """What can refuse the run before anything is computed, beyond the settings'
+    own checks: the memory it needs, the ``--reference`` sweep's summary."""
+    from experiments.flow_control import find_reference
+
+    settings.check_memory()
+    find_reference(settings, args.reference)
+
+
 def settings_from_args(args):
     from experiments.flow_control import Settings, SettingsError
 
@@ -138,93 +224,66 @@ def settings_from_args(args):
         raise SettingsError(
             "--case sets the reward and the filter; give one or the other"
         )
-    if args.reward == "power":
-        raise SettingsError(
-            "--reward must be drag or drag-lift here "
-            "(the power task is python -m experiments.power_gain)"
-        )
-    return Settings(
+    settings = Settings(
         **common_settings(args),
         case=args.case,
         reward=args.reward or "drag",
         filter=args.filter or "none",
     )
-
-
-def default_run_dir(settings) -> pathlib.Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return pathlib.Path("runs") / f"{settings.reward}-{settings.preset}-{stamp}"
-
-
-def check_args(args) -> None:
-    from experiments.flow_control import SettingsError
-
-    if (
-        args.resume is not None
-        and args.run_dir is not None
-        and (args.resume.resolve() != args.run_dir.resolve())
-    ):
-        raise SettingsError("give --resume RUN_DIR or --run-dir, not two folders")
-    if args.stop_after is not None and args.stop_after < 1:
-        raise SettingsError(f"--stop-after must be >= 1, got {args.stop_after}")
-
-
-def settings_for_resume(run_dir, given, defaults):
-    """The run folder's settings, with any option given on the command line checked
-    against them: ``--resume RUN_DIR`` alone continues the run as it was started; an
-    option that contradicts the stored run is refused, naming the setting."""
-    from experiments.flow_control import SettingsError, settings_from_run
-
-    stored = settings_from_run(run_dir)
-    a, b, d = stored.to_dict(), given.to_dict(), defaults.to_dict()
-    for k in a:
-        if k != "case" and b[k] != d[k] and b[k] != a[k]:
-            raise SettingsError(
-                f"--resume: setting {k!r} is {a[k]!r} in the run folder but "
-                f"{b[k]!r} here"
-            )
-    return stored
+    check_before_computing(settings, args)
+    return settings
 
 
 def main(
-    argv=None, *, build_settings=settings_from_args, parser=None, describe=None
+    argv=None,
+    *,
+    build_settings=settings_from_args,
+    parser=None,
+    describe=None,
+    command: str = COMMAND,
 ) -> int:
-    """Parse, validate (exit 2 with one line on bad input), run, print the result."""
-    from experiments.flow_control import SettingsError, check_run_dir, run
+    """Parse, check everything checkable (exit 2 with one line on bad input), run,
+    print the result."""
+    from experiments import flow_control
+    from jaxflow.wake import check_cache_dir
 
     parser = parser or build_parser()
-    args = parser.parse_args(argv)
-    try:
-        check_args(args)
-        settings = build_settings(args)
-        if args.resume is not None:
-            check_run_dir(args.resume, resume=True)
-            defaults = build_settings(parser.parse_args([]))
-            settings = settings_for_resume(args.resume, settings, defaults)
-        run_dir = args.resume or args.run_dir or default_run_dir(settings)
-        check_run_dir(run_dir, resume=args.resume is not None)
-        settings.task()  # validates the flow configuration before any compile
-    except SettingsError as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
-    if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
-        import jax
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            command,
+            build=build_settings,
+            default_dir=lambda a, s: cli.default_run_dir(f"{s.reward}-{s.preset}"),
+            free=FREE,
+        )
+        args, settings = prep.args, prep.settings
+        check_cache_dir()
+        if prep.resumed:
+            flow_control.check_stored(prep.run, settings)
+        if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
+            import jax
 
-        jax.distributed.initialize()
-    try:
-        results = run(
+            jax.distributed.initialize()
+        run = prep.start(
+            total=settings.episodes,
+            unit="episodes",
+            extra=flow_control.manifest_extra(settings),
+        )
+        results = flow_control.run(
             settings,
-            run_dir,
-            resume=args.resume is not None,
+            run,
             progress=not args.no_progress,
             reference=args.reference,
             stop_after=args.stop_after,
         )
-    except SettingsError as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
+        runs.write_output_json(args.json, results)
     (describe or print_summary)(results)
+    if results["episodes_done"] < settings.episodes:
+        print(
+            f"stopped after {results['episodes_done']} of {settings.episodes} "
+            f"episodes; continue with: {parser.prog} --resume {prep.path}"
+        )
     return 0
 
 
@@ -232,8 +291,15 @@ def print_summary(results: dict) -> None:
     per_seed = ", ".join(f"{x:.3f}" for x in results["final_cd_late_per_seed"])
     print(
         f"{results['episodes_done']} episodes; last episode's mean Cd over "
-        f"t >= t_start + 5, per seed: [{per_seed}]; run folder {results['run_dir']}"
+        f"t >= {results['t_late']:g} (the late window), per seed: [{per_seed}]"
     )
+    evaluated = results.get("final_eval_cd_late_per_seed")
+    if evaluated:
+        print(
+            "deterministic policy, last evaluation's late-window Cd per seed: ["
+            + ", ".join(f"{x:.3f}" for x in evaluated)
+            + "]"
+        )
     print(
         f"wall time of the episodes {results['wall_s_episodes']:.0f} s "
         f"({results['wall_s_episodes'] / 60:.1f} min; this invocation "
@@ -241,13 +307,42 @@ def print_summary(results: dict) -> None:
     )
     ref = results.get("reference")
     if ref:
-        first = ref["first_episode_reaching_95"]
+
+        def at(first):
+            return ", ".join(
+                f"seed {s}: " + ("not reached" if f is None else f"episode {f}")
+                for s, f in enumerate(first)
+            )
+
         print(
-            f"static reference: Cd0 {ref['cd0']:.3f}, Cd* {ref['cd_star']:.3f}; 95 % "
-            f"of the best reduction (Cd <= {ref['target_cd_95']:.3f}) reached by "
-            f"{ref['seeds_reaching_95']} of {len(first)} seeds, first at episodes "
-            f"{first}"
+            f"static reference ({ref.get('source')}): Cd0 {ref['cd0']:.3f}, "
+            f"Cd* {ref['cd_star']:.3f}; 95 % of the best reduction means "
+            f"Cd <= {ref['target_cd_95']:.3f}: "
+            f"{at(ref['first_episode_reaching_95']) or 'no episode yet'}"
         )
+        if "first_eval_episode_reaching_95" in ref:
+            print(
+                "  deterministic evaluation: "
+                f"{at(ref['first_eval_episode_reaching_95']) or 'no episode yet'}"
+            )
+    print_files(results)
+
+
+def print_files(results: dict) -> None:
+    """The run folder, its figures and its summary.json (the last lines printed)."""
+    import pathlib
+
+    run_dir = pathlib.Path(results["run_dir"])
+
+    def short(p):
+        p = pathlib.Path(p)
+        return p.name if p.parent == run_dir else str(p)
+
+    figures = results.get("figures") or []
+    print(f"run folder {run_dir}")
+    if figures:
+        print(f"figures: {', '.join(short(p) for p in figures)}")
+    print(f"summary: {results.get('summary_json', run_dir / 'summary.json')}")
 
 
 if __name__ == "__main__":

@@ -1,15 +1,24 @@
 """Figures of a flow-control run folder, after Fan et al. (2020), Figs. 3-5.
 
-* ``learning_curve.png``: Cd, Cl and the actions per episode (mean over
-  ``t >= t_start + 5``); one seed: its line with the within-episode +-1 std band;
-  several: the mean over seeds with a +-1 std band over seeds, and each seed thin.
-  Cd0 and Cd* of a static sweep of the same flow as dashed lines (Fig. 3a).
+* ``learning_curve.png``: Cd, Cl and the actions per episode (mean over the late
+  window ``t >= t_start + t_settle``); one seed: its line with the within-episode
+  +-1 std band; several: the mean over seeds with a +-1 std band over seeds, and each
+  seed thin; the deterministic evaluation's late-window values (``--eval-every``) as
+  squares. Cd0 and Cd* as dashed lines (Fig. 3a): a static sweep's of the same flow,
+  or the run's own two static points (``flow_control.static_reference``).
 * ``traces.png``: Cd and the rotation rates against time in chosen episodes (Fig. 3d).
 * ``power_gain.png`` (power task): eta per episode beside the static eta curve along
   eps1 = -eps2 (Fig. 4a).
+* ``vorticity_episode_NNN.png``: drawn during the run (``experiments.plots``); listed
+  by :func:`all_figures` with the rest.
+
+Episode axes carry whole episodes only.
 
 Everything is read back from the run folder (``metrics.csv``, ``traces/``), so a
-figure can be redrawn from a finished run without the training state.
+figure can be redrawn from a finished run without the training state. ``settings``
+is the run's ``flow_control.Settings`` (the tank's runs give their own settings with
+the fields the figures read: ``preset``, ``reward``, ``filter``, ``one_action``,
+``eps_max``, ``t_start``).
 """
 
 from __future__ import annotations
@@ -23,6 +32,24 @@ def _plt():
     from experiments.plots import pyplot
 
     return pyplot()
+
+
+def _whole_episodes(ax):
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
+def _at_eps(best: dict) -> str:
+    if best.get("eps1") is None or best.get("eps2") is None:
+        return ""
+    return f" at ε = ({best['eps1']:g}, {best['eps2']:g})"
+
+
+def _t_late(settings) -> float:
+    """Where the late window begins (``t_start + t_settle``; 5 D/U if the settings
+    have no ``t_settle``)."""
+    return settings.t_start + getattr(settings, "t_settle", 5.0)
 
 
 def _table(run_dir: pathlib.Path):
@@ -77,29 +104,45 @@ def learning_curve(run_dir, settings, ref=None, path=None):
                 alpha=0.25,
                 label="±1 std over seeds",
             )
+        ev = t.get(f"eval_{q}_late_mean")
+        if ev is not None and np.isfinite(ev).any():
+            shown = np.isfinite(ev).any(axis=1)
+            ax.plot(
+                episodes[shown],
+                np.nanmean(ev[shown], axis=1),
+                "s--",
+                color="C2",
+                ms=4,
+                lw=0.8,
+                label="deterministic policy"
+                + ("" if n_seeds == 1 else f" (mean of {n_seeds} seeds)"),
+            )
         if q == "cd" and ref is not None:
+            from experiments.flow_control import reference_label
+
             ax.axhline(
                 ref["cd0"],
                 color="k",
                 ls="--",
                 lw=1,
-                label=f"Cd0 = {ref['cd0']:.3f} (static sweep)",
+                label=f"Cd0 = {ref['cd0']:.3f} ({reference_label(ref)})",
             )
             ax.axhline(
                 ref["best"]["cd"],
                 color="C3",
                 ls="--",
                 lw=1,
-                label=f"Cd* = {ref['best']['cd']:.3f}",
+                label=f"Cd* = {ref['best']['cd']:.3f}{_at_eps(ref['best'])}",
             )
         if q.startswith("eps"):
             ax.set_ylim(-1.1 * settings.eps_max, 1.1 * settings.eps_max)
         ax.set_ylabel(label)
         ax.legend(fontsize=7, loc="best")
     axes[-1].set_xlabel("episode")
+    _whole_episodes(axes[-1])
     axes[0].set_title(
         f"TD3, {settings.preset}, reward {settings.reward}, filter {settings.filter}"
-        f", mean over t ≥ {settings.t_start + 5:g}"
+        f", mean over t ≥ {_t_late(settings):g}"
     )
     path = pathlib.Path(path or run_dir / "learning_curve.png")
     fig.savefig(path, dpi=120, bbox_inches="tight")
@@ -162,7 +205,8 @@ def power_gain(run_dir, settings, cd0, ref=None, path=None):
         ax2.plot(curve["eps2"], curve["eta"], "s-", color="0.4", label="static sweep")
     ax2.plot(eps2[-1], eta[-1], "o", color="C0", label="TD3, last episode (per seed)")
     ax1.set_xlabel("episode")
-    ax1.set_ylabel(f"η (mean over t ≥ {settings.t_start + 5:g})")
+    _whole_episodes(ax1)
+    ax1.set_ylabel(f"η (mean over t ≥ {_t_late(settings):g})")
     ax1.legend(fontsize=8)
     ax2.set_xlabel("ε2 = −ε1")
     ax2.set_ylabel("η")
@@ -175,13 +219,15 @@ def power_gain(run_dir, settings, cd0, ref=None, path=None):
 
 
 def all_figures(run_dir, settings, times, ref=None, cd0=None):
-    """Every figure the run folder supports; returns their paths."""
+    """Every figure the run folder supports, drawn now, and the vorticity snapshots
+    drawn during the run; returns their paths."""
     run_dir = pathlib.Path(run_dir)
     if not (run_dir / "metrics.csv").is_file():
         return []
     out = [learning_curve(run_dir, settings, ref), traces(run_dir, settings)]
     if settings.reward == "power":
         out.append(power_gain(run_dir, settings, cd0, ref))
+    out.extend(sorted(run_dir.glob("vorticity_episode_*.png")))
     return [p for p in out if p is not None]
 
 
@@ -191,10 +237,10 @@ def compare_runs(
     ref=None,
     path=None,
     title="",
-    cd_label="Cd (true, t ≥ t_start + 5)",
+    cd_label="Cd (true, late window)",
 ):
     """Learning curves of several runs (mean over seeds, +-1 std over seeds) on one
-    figure: Cd and Cl over t >= t_start + 5 against episodes (the Kalman ablation)."""
+    figure: Cd and Cl in the late window against episodes (the Kalman ablation)."""
     plt = _plt()
     fig, (ax_cd, ax_cl) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
     for i, (run_dir, label) in enumerate(zip(run_dirs, labels, strict=True)):
@@ -210,6 +256,7 @@ def compare_runs(
     ax_cd.set_ylabel(cd_label)
     ax_cl.set_ylabel("Cl")
     ax_cl.set_xlabel("episode")
+    _whole_episodes(ax_cl)
     ax_cd.legend(fontsize=8)
     ax_cd.set_title(title)
     path = pathlib.Path(path)

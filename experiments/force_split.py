@@ -1,7 +1,7 @@
 """Whose force is it? The main cylinder's force with a sub-cell gap, by resolution.
 
     python -m experiments.force_split --gap 0.025 --u-in 0
-    python -m experiments.force_split --gap 0.025 --u-in 1
+    python -m experiments.force_split --gap 0.025 --u-in 1 --cells-per-d 24,48,96
 
 Issue 9: in the ``paper`` preset the gap between the main cylinder and a control
 cylinder (0.025 D) is 0.6 cells at 24 cells/D, so their smoothing bands share cells and
@@ -10,110 +10,224 @@ the penalisation's reaction there has to be split between them
 reaction, ``"own"`` the reaction of its own forcing term). The flow is the same either
 way, and so is the three bodies' total (which the control-volume balance checks,
 ``experiments.momentum_balance``); the split is not. This runs the three-cylinder
-layout (main cylinder at rest, the control cylinders at ``(-eps, eps)``) in fluid at
-rest (``--u-in 0``) or in a stream (``--u-in 1``) from rest, at each resolution of
-``--cells``, and prints the main cylinder's and control cylinder 1's mean Cd (over the
-second half of ``--t-end``) under both splits, with the total: where the two splits
-disagree, no per-body force is defined to better than their difference, and the
-resolution at which they meet (the gap a few cells wide) is the one per-body forces
-need.
+layout (main cylinder at rest, the control cylinders at ``(--eps1, --eps2)``) in fluid
+at rest (``--u-in 0``) or in a stream (``--u-in 1``) from rest to ``--t-end``, at each
+resolution of ``--cells-per-d``, and prints the main cylinder's and control cylinder
+1's mean Cd over the last ``--t-average`` D/U (by default the second half of the run)
+under both splits, with the total: where the two splits disagree, no per-body force is
+defined to better than their difference, and the resolution at which they meet (the
+gap a few cells wide) is the one per-body forces need. The layout is this command's own
+(``--gap``, the main cylinder at 0.3125 of the domain's length), so it takes no
+``--preset``; without ``--dt`` each resolution runs at 0.9 of its stability limit.
+Prints one line per resolution (and writes ``--json``); writes no run folder.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import pathlib
-import sys
+import math
 
-from experiments.flow_control import add_immersion_argument
+from experiments import cli, runs
+from experiments.settings import SettingsError
+
+#: The resolutions studied by default (cells per D).
+CELLS = "12,16,24,32,48,64,96,128"
+#: Without --dt, each resolution runs at this fraction of its stability limit.
+DT_FRACTION = 0.9
+
+
+def _set_default(p, dest: str, default, help: str) -> None:
+    for action in p._actions:
+        if action.dest == dest:
+            action.default, action.help = default, help
+    p.set_defaults(**{dest: default})
 
 
 def build_parser():
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.force_split",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = cli.make_parser("python -m experiments.force_split", __doc__)
+    cli.add_flow_arguments(p, presets=None, cells="list", cells_default=CELLS)
+    # argparse converts string defaults with the option's type (--domain 8x4)
+    _set_default(p, "re", 100.0, "Reynolds number U D / nu")
+    _set_default(p, "domain", "8x4", "domain length x height in D")
+    _set_default(
+        p,
+        "dt",
+        None,
+        "time step in D/U at every resolution (default: 0.9 of each resolution's "
+        "stability limit)",
     )
-    p.add_argument("--gap", type=float, default=0.025, help="g/D")
-    p.add_argument("--u-in", type=float, default=0.0, help="0: fluid at rest")
-    p.add_argument("--eps", type=float, default=2.0)
-    p.add_argument("--re", type=float, default=100.0)
-    p.add_argument("--t-end", type=float, default=2.0)
-    p.add_argument("--cells", type=str, default="12,16,24,32,48,64,96,128",
-                   help="cells per D, comma-separated")
-    p.add_argument("--domain", type=float, nargs=2, default=[8.0, 4.0],
-                   metavar=("L", "H"))
-    p.add_argument("--json", type=pathlib.Path, default=None)
-    add_immersion_argument(p)
+    g = p.add_argument_group("the layout, the point and the windows")
+    g.add_argument("--gap", type=float, default=0.025, help="surface gap g/D")
+    g.add_argument(
+        "--u-in",
+        type=float,
+        default=0.0,
+        help="inflow speed in U (default 0: fluid at rest)",
+    )
+    g.add_argument(
+        "--eps1",
+        type=float,
+        default=-2.0,
+        help="rotation rate of control cylinder 1 (upper), surface speed / U",
+    )
+    g.add_argument(
+        "--eps2",
+        type=float,
+        default=2.0,
+        help="rotation rate of control cylinder 2 (lower)",
+    )
+    g.add_argument(
+        "--t-end", type=float, default=2.0, help="D/U from rest (the run's end)"
+    )
+    g.add_argument(
+        "--t-average",
+        type=float,
+        default=None,
+        help="length of the averaging window ending at --t-end, D/U (default: the "
+        "second half of the run)",
+    )
+    g = p.add_argument_group("output (a measurement: no run folder)")
+    g.add_argument(
+        "--json",
+        type=cli.path,
+        default=None,
+        metavar="PATH",
+        help="also write the results to PATH",
+    )
+    g.add_argument(
+        "--no-progress", action="store_true", help="no progress bar (logs, CI)"
+    )
     return p
 
 
-def run(args) -> list[dict]:
+def plan(args) -> list[dict]:
+    """One entry per resolution (``cells_per_d``, ``config``, ``steps``,
+    ``n_average``), every refusal one :class:`SettingsError` line, before any
+    computing."""
+    from jaxflow.config import FlowConfig, three_cylinders
+
+    for name in ("gap", "u_in", "eps1", "eps2", "t_end", "t_average", "re", "dt"):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            raise SettingsError(f"--{name.replace('_', '-')} must be finite, got {v}")
+    for name in ("gap", "t_end", "re"):
+        if not getattr(args, name) > 0:
+            raise SettingsError(
+                f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name):g}"
+            )
+    if args.u_in < 0:
+        raise SettingsError(
+            f"--u-in must be >= 0 (the inflow enters at x = 0), got {args.u_in:g}"
+        )
+    if args.dt is not None and args.dt <= 0:
+        raise SettingsError(f"--dt must be > 0, got {args.dt:g}")
+    t_average = 0.5 * args.t_end if args.t_average is None else args.t_average
+    if not 0 < t_average <= args.t_end:
+        raise SettingsError(
+            f"--t-average {t_average:g} must be > 0 and fit in the run "
+            f"(--t-end {args.t_end:g})"
+        )
+    length, height = args.domain
+    points = []
+    for n in args.cells_per_d:
+        try:
+            bodies = three_cylinders(args.gap, x0=0.3125 * length, height=height)
+            base = dict(
+                bodies=bodies,
+                cells_per_d=n,
+                length=length,
+                height=height,
+                re=args.re,
+                max_rotation=max(abs(args.eps1), abs(args.eps2)),
+                u_in=args.u_in,
+            )
+            if args.immersion is not None:
+                base["immersion"] = args.immersion
+            dt = args.dt
+            if dt is None:
+                dt = DT_FRACTION * FlowConfig(dt=1e-6, **base).max_stable_dt
+            cfg = FlowConfig(dt=dt, **base)
+        except ValueError as err:
+            raise SettingsError(f"--cells-per-d {n}: {err}") from None
+        steps = int(round(args.t_end / dt))
+        # by default the second half, as before the option: the last ceil(steps / 2)
+        n_average = (
+            steps - steps // 2 if args.t_average is None else int(round(t_average / dt))
+        )
+        if n_average < 1:
+            raise SettingsError(
+                f"--t-average {t_average:g} is below one time step (dt = {dt:.3g} at "
+                f"{n} cells per D)"
+            )
+        points.append(
+            {"cells_per_d": n, "config": cfg, "steps": steps, "n_average": n_average}
+        )
+    return points
+
+
+def measure(points: list[dict], args) -> list[dict]:
+    """Both splits at every resolution (the expensive part); prints a line each."""
     import warnings
 
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from tqdm.auto import tqdm
 
     from jaxflow.bodies import BandOverlapWarning
-    from jaxflow.config import FlowConfig, three_cylinders
     from jaxflow.solver import initial_state, make_rollout
 
     warnings.simplefilter("ignore", BandOverlapWarning)  # the point of the study
-    length, height = args.domain
     rows = []
-    for n in [int(c) for c in args.cells.split(",")]:
-        bodies = three_cylinders(args.gap, x0=0.3125 * length, height=height)
-        base = dict(bodies=bodies, cells_per_d=n, length=length, height=height,
-                    re=args.re, max_rotation=abs(args.eps), u_in=args.u_in)
-        if args.immersion is not None:
-            base["immersion"] = args.immersion
-        dt = 0.9 * FlowConfig(dt=1e-6, **base).max_stable_dt
-        cfg = FlowConfig(dt=dt, **base)
-        steps = int(round(args.t_end / dt))
-        row = {"cells_per_d": n, "gap_cells": args.gap * n, "dt": dt, "steps": steps,
-               "bands_overlap": bool(args.gap * n < 2 * cfg.mask_width)}
-        for split in ("share", "own"):
-            rollout = jax.jit(make_rollout(cfg, steps, force_split=split))
-            _, f = rollout(initial_state(cfg), jnp.array([0.0, -args.eps, args.eps]))
-            cd = 2 * np.asarray(f.total)[steps // 2 :, :, 0].mean(axis=0)
-            row[f"main_{split}"] = float(cd[0])
-            row[f"control1_{split}"] = float(cd[1])
-            row[f"total_{split}"] = float(cd.sum())
-        rows.append(row)
-        print(f"{n:4d} cells/D, gap {row['gap_cells']:4.2f} cells"
-              f"{' (bands overlap)' if row['bands_overlap'] else '                '}: "
-              f"main Cd {row['main_share']:+.4f} share, {row['main_own']:+.4f} own "
-              f"(differ by {abs(row['main_share'] - row['main_own']):.4f}); control 1 "
-              f"{row['control1_share']:+.4f}, {row['control1_own']:+.4f}; total "
-              f"{row['total_share']:+.4f}", flush=True)
+    bar = tqdm(
+        total=2 * len(points),
+        unit="run",
+        desc="resolutions x splits",
+        disable=args.no_progress,
+        leave=False,
+    )
+    with bar:
+        for point in points:
+            n, cfg, steps = point["cells_per_d"], point["config"], point["steps"]
+            row = {
+                "cells_per_d": n,
+                "gap_cells": args.gap * n,
+                "dt": cfg.dt,
+                "steps": steps,
+                "steps_averaged": point["n_average"],
+                "bands_overlap": bool(args.gap * n < 2 * cfg.mask_width),
+            }
+            rotation = jnp.array([0.0, args.eps1, args.eps2])
+            for split in ("share", "own"):
+                rollout = jax.jit(make_rollout(cfg, steps, force_split=split))
+                _, f = rollout(initial_state(cfg), rotation)
+                late = np.asarray(f.total)[steps - point["n_average"] :, :, 0]
+                cd = 2 * late.mean(axis=0)
+                row[f"main_{split}"] = float(cd[0])
+                row[f"control1_{split}"] = float(cd[1])
+                row[f"total_{split}"] = float(cd.sum())
+                bar.update()
+            rows.append(row)
+            overlap = " (bands overlap)" if row["bands_overlap"] else " " * 16
+            bar.write(
+                f"{n:4d} cells/D, gap {row['gap_cells']:4.2f} cells{overlap}: "
+                f"main Cd {row['main_share']:+.4f} share, {row['main_own']:+.4f} own "
+                f"(differ by {abs(row['main_share'] - row['main_own']):.4f}); "
+                f"control 1 {row['control1_share']:+.4f}, "
+                f"{row['control1_own']:+.4f}; total {row['total_share']:+.4f}"
+            )
     return rows
 
 
 def main(argv=None) -> list[dict]:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        cells = [int(c) for c in args.cells.split(",")]
-    except ValueError:
-        parser.error(
-            f"--cells must be integers separated by commas, got {args.cells!r}")
-    if not (cells and min(cells) >= 4 and args.gap > 0 and args.t_end > 0
-            and args.re > 0):
-        parser.error("need --cells >= 4, --gap > 0, --t-end > 0 and --re > 0")
-    try:
-        rows = run(args)
-    except ValueError as e:
-        parser.error(str(e))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in
-                                                  vars(args).items()},
-                                         "rows": rows}, indent=2))
+    with cli.errors(parser):
+        args = parser.parse_args(argv)
+        runs.check_output_file(args.json, "--json")
+        points = plan(args)
+        rows = measure(points, args)
+        runs.write_output_json(args.json, {"args": vars(args), "rows": rows})
     return rows
 
 
 if __name__ == "__main__":
     main()
-    sys.exit(0)

@@ -1,44 +1,126 @@
 """Grid study of the paper flow (issue 9): Cd per body, Cl amplitude and St on the
 anti-diagonal eps2 = -eps1, by resolution and band width.
 
-    python -m experiments.grid_study --preset paper --out runs/grid-paper
+    python -m experiments.grid_study --preset paper --run-dir runs/grid-paper
+    python -m experiments.grid_study --cells-per-d 24,32 --mask-width 0.5,1 \\
+        --eps-list 0,5 --run-dir runs/grid-bands
+    python -m experiments.grid_study --resume runs/grid-paper
 
-Fan et al. (arXiv 2003.03419, Table 1) run 24 cells per D. For each resolution n (and
-each smoothing half-width of ``--mask-widths``, in cells) the time step is scaled with
-the cell, dt = 0.0075 * 24 / n (the preset's Courant numbers), the uncontrolled wake is
-developed to ``--t-start`` (cached per configuration, ``jaxflow.wake``), and every rate
-of ``--eps`` is held for ``--t-settle`` D/U and averaged over ``--t-average`` D/U (the
-static sweep's measurement). Per point: each body's mean Cd (total force and pressure
-only), the three bodies' sum, the main cylinder's mean Cl, Cl amplitude and Strouhal
-number. The table is written to ``OUT/grid_study.json`` after every point; a rerun
-skips the points it holds.
+Fan et al. (arXiv 2003.03419, Table 1) run 24 cells per D. For each resolution n of
+``--cells-per-d`` (and each smoothing half-width of ``--mask-width``, in cells) the time
+step is scaled with the cell, dt = 0.0075 * 24 / n (the preset's Courant numbers; 0.8
+times the stability limit where that is above it, or ``--dt`` for every resolution),
+the uncontrolled wake is developed to ``--t-start`` (cached per configuration,
+``jaxflow.wake``), and every rate of ``--eps-list`` (several rates, eps2 = -eps1 = E)
+is held for ``--t-settle`` D/U and averaged over ``--t-average`` D/U (the static
+sweep's measurement). Per point: each body's mean Cd (total force and pressure only),
+the three bodies' sum, the main cylinder's mean Cl, Cl amplitude and Strouhal number.
+The table is written to ``RUN_DIR/grid_study.json`` after every point and recorded in
+the run's manifest; ``--resume RUN_DIR`` continues with the points it lacks.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import pathlib
 import sys
 import time
 
-from experiments.flow_control import add_immersion_argument
+from experiments import cli, runs, simulate
+from experiments.settings import SettingsBase, SettingsError
+from jaxflow import validate
+from jaxflow.envs.cylinders import PRESETS
+
+COMMAND = "experiments.grid_study"
+TABLE = "grid_study.json"
+#: Largest |eps| of the presets' flows (FlowConfig.max_rotation).
+EPS_LIMIT = 5.0
 
 
-def build_parser():
-    p = argparse.ArgumentParser(prog="python -m experiments.grid_study",
-                                description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", choices=["paper", "published_code"], default="paper")
-    p.add_argument("--cells", default="24,32,48", help="cells per D, comma-separated")
-    p.add_argument("--mask-widths", default="1", help="band half-widths in cells")
-    p.add_argument("--eps", default="0,2.5,5", help="eps2 = -eps1 values")
-    p.add_argument("--t-start", type=float, default=80.0)
-    p.add_argument("--t-settle", type=float, default=5.0)
-    p.add_argument("--t-average", type=float, default=10.0)
-    add_immersion_argument(p)
-    p.add_argument("--out", type=pathlib.Path, required=True)
-    return p
+@dataclasses.dataclass(frozen=True)
+class GridStudySettings(SettingsBase):
+    preset: str = "paper"
+    cells_per_d: tuple[int, ...] = (24, 32, 48)
+    mask_width: tuple[float, ...] = (1.0,)  # band half-widths, in cells
+    eps_list: tuple[float, ...] = (0.0, 2.5, 5.0)  # eps2 = -eps1
+    re: float | None = None
+    domain: tuple[float, ...] | None = None  # (length, height) in D
+    immersion: str | None = None
+    dt: float | None = None  # None: scaled with the cell (time_step)
+    t_start: float = 80.0
+    t_settle: float = 5.0
+    t_average: float = 10.0
+
+    def check(self) -> None:
+        simulate.check_flow_fields(self)
+        for name in ("mask_width", "eps_list"):
+            if not getattr(self, name):
+                raise SettingsError(f"{name} must name at least one value")
+        for w in self.mask_width:
+            validate.number("mask_width", w, low=0, low_open=True, error=SettingsError)
+        for e in self.eps_list:
+            validate.number("eps_list", e, error=SettingsError)
+            if abs(e) > EPS_LIMIT:
+                raise SettingsError(
+                    f"eps_list: {e:g} is outside [-{EPS_LIMIT:g}, {EPS_LIMIT:g}] (the "
+                    "flows' largest rotation rate)"
+                )
+        if not self.t_start > 0:
+            raise SettingsError(
+                f"t_start must be > 0 (every point starts from the developed wake "
+                f"there), got {self.t_start:g}"
+            )
+        validate.number("t_settle", self.t_settle, low=0, error=SettingsError)
+        if not self.t_average > 0:
+            raise SettingsError(f"t_average must be > 0, got {self.t_average:g}")
+
+    def flow(self, n: int, w: float):
+        """The flow at ``n`` cells per D and band half-width ``w`` cells."""
+        from jaxflow.config import PRESETS as FLOWS
+
+        make = FLOWS[self.preset]
+        changes = {"cells_per_d": n, "mask_width": w}
+        if self.re is not None:
+            changes["re"] = self.re
+        if self.domain is not None:
+            changes["length"], changes["height"] = self.domain
+        if self.immersion is not None:
+            changes["immersion"] = self.immersion
+        try:
+            dt = self.dt if self.dt is not None else time_step(make, changes)
+            return make(**changes, dt=dt)
+        except ValueError as err:
+            raise SettingsError(str(err).strip().splitlines()[0]) from None
+
+    def window_steps(self, dt: float) -> tuple[int, int]:
+        """``(n_settle, n_average)``; a start or an average below one step refused."""
+        if round(self.t_start / dt) < 1:
+            raise SettingsError(
+                f"t_start = {self.t_start:g} is below one time step (dt = {dt:g}): the "
+                "developed wake exists at whole steps n dt, n >= 1"
+            )
+        n_average = round(self.t_average / dt)
+        if n_average < 1:
+            raise SettingsError(
+                f"t_average = {self.t_average:g} is shorter than one time step "
+                f"(dt = {dt:g})"
+            )
+        return round(self.t_settle / dt), n_average
+
+    def points(self):
+        return [(n, w, e) for n in self.cells_per_d for w in self.mask_width
+                for e in self.eps_list]
+
+
+def time_step(make, changes: dict) -> float:
+    """0.0075 * 24 / n (the paper's Courant numbers at every resolution), or 0.8 times
+    the stability limit where that is above it (a higher Re)."""
+    from jaxflow.config import FlowConfig
+
+    dt = FlowConfig.dt * FlowConfig.cells_per_d / changes["cells_per_d"]
+    limit = make(**changes, dt=1e-9).max_stable_dt
+    return dt if dt <= limit else round(cli.DT_SAFETY * limit, 6)
 
 
 def measure(config, wake, eps, n_settle, n_average):
@@ -90,74 +172,151 @@ def convergence(rows) -> list[dict]:
     return out
 
 
-def main(argv=None) -> dict:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        cells = [int(c) for c in args.cells.split(",")]
-        widths = [float(w) for w in args.mask_widths.split(",")]
-        rates = [float(e) for e in args.eps.split(",")]
-    except ValueError:
-        parser.error("--cells, --mask-widths and --eps are comma-separated numbers")
-    if min(cells) < 4 or min(widths) <= 0 or not (args.t_average > 0
-                                                   and args.t_settle >= 0):
-        parser.error("need cells >= 4, mask widths > 0, --t-average > 0")
+def build_parser():
+    p = cli.make_parser("python -m experiments.grid_study", __doc__)
+    cli.add_flow_arguments(p, presets=PRESETS, cells="list", cells_default=(24, 32, 48))
+    simulate.set_help(p, "cells_per_d", "cells per D, a comma list (each >= "
+                      f"{cli.MIN_CELLS_PER_D}; default 24,32,48)")
+    simulate.set_help(p, "dt", "one time step in D/U for every resolution (default: "
+                      "0.0075 x 24 / n, or 0.8 x the stability limit where that is "
+                      "above it)")
+    g = p.add_argument_group("study")
+    g.add_argument(
+        "--mask-width",
+        type=cli.float_list,
+        default=(1.0,),
+        metavar="W[,W...]",
+        help="smoothing half-widths of the bands in cells, a comma list (default 1)",
+    )
+    g.add_argument(
+        "--eps-list",
+        type=cli.float_list,
+        default=(0.0, 2.5, 5.0),
+        metavar="E[,E...]",
+        help="the rates studied, eps2 = -eps1 = E, a comma list (this command "
+        f"studies several; |E| <= {EPS_LIMIT:g}; default 0,2.5,5)",
+    )
+    g.add_argument(
+        "--t-start",
+        type=float,
+        default=80.0,
+        help="the developed wake every point starts from, D/U (cached)",
+    )
+    g.add_argument(
+        "--t-settle",
+        type=float,
+        default=5.0,
+        help="D/U after the start before averaging",
+    )
+    g.add_argument(
+        "--t-average",
+        type=float,
+        default=10.0,
+        help="length of the averaging window, D/U, after the settling",
+    )
+    cli.add_run_arguments(p, run_dir_default="runs/grid-<preset>-<time>")
+    return p
+
+
+def build_settings(args) -> GridStudySettings:
+    """The study's settings, every flow and window checked before computing."""
+    s = GridStudySettings(
+        preset=args.preset,
+        cells_per_d=args.cells_per_d,
+        mask_width=args.mask_width,
+        eps_list=args.eps_list,
+        re=args.re,
+        domain=args.domain,
+        immersion=args.immersion,
+        dt=args.dt,
+        t_start=args.t_start,
+        t_settle=args.t_settle,
+        t_average=args.t_average,
+    )
+    for n in s.cells_per_d:
+        for w in s.mask_width:
+            s.window_steps(s.flow(n, w).dt)
+    return s
+
+
+def default_dir(args, settings: GridStudySettings) -> pathlib.Path:
+    return cli.default_run_dir(f"grid-{settings.preset}")
+
+
+def _read_table(path: pathlib.Path) -> dict:
+    table = json.loads(path.read_text())
+    if not isinstance(table, dict) or not isinstance(table.get("rows"), list):
+        raise ValueError("no list of rows")
+    for r in table["rows"]:  # what the resume and convergence() read is there
+        (r["cells_per_d"], r["mask_width"], r["eps"], r["cd"]["main"])
+    return table
+
+
+def run_study(prep: cli.Prepared) -> dict:
     import warnings
 
-    from agents.checkpoint import atomic_write
+    from jaxflow import wake as wakes
     from jaxflow.bodies import BandOverlapWarning
-    from jaxflow.config import PRESETS
-    from jaxflow.wake import developed_wake
 
-    warnings.simplefilter("ignore", BandOverlapWarning)  # measured here, not warned
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "grid_study.json"
-    table = json.loads(path.read_text()) if path.exists() else {"rows": []}
-    # Rows from before issue 9's body treatment carry no "immersion": they are
-    # brinkman's.
-    done = {(r["cells_per_d"], r["mask_width"], r["eps"],
-             r.get("immersion", "brinkman")) for r in table["rows"]}
-    extra = {} if args.immersion is None else {"immersion": args.immersion}
-    for n in cells:
-        for w in widths:
-            dt = 0.0075 * 24 / n
-            try:
-                cfg = PRESETS[args.preset](cells_per_d=n, dt=dt, mask_width=w,
-                                           **extra)
-            except ValueError as e:
-                parser.error(str(e))
-            wake = None
-            for eps in rates:
-                if (n, w, eps, cfg.immersion) in done:
-                    continue
-                t0 = time.perf_counter()
-                if wake is None:
-                    wake = developed_wake(cfg, args.t_start)
-                m = measure(cfg, wake, eps, round(args.t_settle / dt),
-                            round(args.t_average / dt))
-                t, p = m["total"], m["pressure"]
-                row = {"cells_per_d": n, "mask_width": w, "eps": eps, "dt": dt,
-                       "immersion": cfg.immersion,
-                       "cd": {b: t[b]["cd_mean"] for b in t},
-                       "cd_pressure": {b: p[b]["cd_mean"] for b in p},
-                       "main_cl_mean": t["main"]["cl_mean"],
-                       "main_cl_amplitude": t["main"]["cl_amplitude"],
-                       "main_strouhal": t["main"]["strouhal"],
-                       "wall_s": time.perf_counter() - t0}
-                table["rows"].append(row)
-                table["preset"] = args.preset
-                atomic_write(path, json.dumps(table, indent=2).encode())
-                cd, cdp = row["cd"], row["cd_pressure"]
-                print(f"{args.preset} {cfg.immersion} {n} cells/D, band {w:g} cell, "
-                      f"eps {eps:g}: main "
-                      f"Cd {cd['main']:+.4f} (p {cdp['main']:+.4f}), controls "
-                      f"{cd['control1']:+.4f} {cd['control2']:+.4f}, sum "
-                      f"{cd['all']:+.4f}; "
-                      f"main Cl {row['main_cl_mean']:+.3f} amp "
-                      f"{row['main_cl_amplitude']:.3f} St {row['main_strouhal']:.3f} "
-                      f"({row['wall_s']:.0f} s)", flush=True)
-    table["convergence"] = convergence(table["rows"])
-    atomic_write(path, json.dumps(table, indent=2).encode())
+    s, path = prep.settings, prep.path / TABLE
+    points = s.points()
+    wakes.check_cache_dir()
+    table = {"preset": s.preset, "rows": []}
+    if prep.resumed and (prep.run.done > 0 or path.is_file()):
+        table = prep.run.require(TABLE, reader=_read_table)
+        if len(table["rows"]) < prep.run.done:
+            raise runs.RunError(
+                f"--resume {prep.path}: the manifest records {prep.run.done} points "
+                f"done but {path} holds {len(table['rows'])}; restore it or start a "
+                "new run"
+            )
+    done = {(r["cells_per_d"], r["mask_width"], r["eps"]) for r in table["rows"]}
+    run = prep.start(total=len(points), unit="points")
+    with run, warnings.catch_warnings():
+        warnings.simplefilter("ignore", BandOverlapWarning)  # measured here
+        if prep.resumed and all(p in done for p in points):
+            print(f"{prep.path}: the study is finished ({len(points)} points); "
+                  f"rewriting {TABLE}'s convergence", file=sys.stderr)
+        for n in s.cells_per_d:
+            for w in s.mask_width:
+                cfg = s.flow(n, w)
+                n_settle, n_average = s.window_steps(cfg.dt)
+                wake = None
+                for eps in s.eps_list:
+                    if (n, w, eps) in done:
+                        continue
+                    t0 = time.perf_counter()
+                    if wake is None:
+                        wake = wakes.developed_wake(
+                            cfg, s.t_start, progress=not prep.args.no_progress
+                        )
+                    m = measure(cfg, wake, eps, n_settle, n_average)
+                    t, p = m["total"], m["pressure"]
+                    row = {"cells_per_d": n, "mask_width": w, "eps": eps,
+                           "dt": cfg.dt, "immersion": cfg.immersion,
+                           "cd": {b: t[b]["cd_mean"] for b in t},
+                           "cd_pressure": {b: p[b]["cd_mean"] for b in p},
+                           "main_cl_mean": t["main"]["cl_mean"],
+                           "main_cl_amplitude": t["main"]["cl_amplitude"],
+                           "main_strouhal": t["main"]["strouhal"],
+                           "wall_s": time.perf_counter() - t0}
+                    table["rows"].append(row)
+                    done.add((n, w, eps))
+                    runs.atomic_write_text(path, json.dumps(table, indent=2))
+                    run.progress(len(table["rows"]), files=[TABLE])
+                    cd, cdp = row["cd"], row["cd_pressure"]
+                    print(f"{s.preset} {cfg.immersion} {n} cells/D, band {w:g} cell, "
+                          f"eps {eps:g}: main "
+                          f"Cd {cd['main']:+.4f} (p {cdp['main']:+.4f}), controls "
+                          f"{cd['control1']:+.4f} {cd['control2']:+.4f}, sum "
+                          f"{cd['all']:+.4f}; "
+                          f"main Cl {row['main_cl_mean']:+.3f} amp "
+                          f"{row['main_cl_amplitude']:.3f} St "
+                          f"{row['main_strouhal']:.3f} ({row['wall_s']:.0f} s)",
+                          flush=True)
+        table["convergence"] = convergence(table["rows"])
+        runs.atomic_write_text(path, json.dumps(table, indent=2))
+        run.finish()
     for c in table["convergence"]:
         cds = ", ".join(
             f"{n}: {v:+.4f}" for n, v in zip(c["cells"], c["cd"], strict=True))
@@ -166,6 +325,16 @@ def main(argv=None) -> dict:
               f"{c['body']:>8}: {cds}; order "
               + ("n/a (not monotone)" if ext is None
                  else f"{c['order']:.2f}, Richardson {ext:+.4f}"))
+    return table
+
+
+def main(argv=None) -> dict:
+    parser = build_parser()
+    with cli.errors(parser):
+        prep = cli.prepare(parser, argv, COMMAND, build=build_settings,
+                           default_dir=default_dir, outputs=("json",))
+        table = run_study(prep)
+        runs.write_output_json(prep.args.json, table)
     return table
 
 

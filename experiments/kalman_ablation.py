@@ -1,54 +1,87 @@
 """The Kalman-filter ablation in simulation: cases I, II and III under sensor noise.
 
     python -m experiments.kalman_ablation --sensor-noise 2.0 --seeds 5 \\
-        --out runs/ablation
+        --run-dir runs/ablation
+    python -m experiments.kalman_ablation --resume runs/ablation
 
 Fan et al. (arXiv 2003.03419), Sec. 3.1: in the tank, case I (reward -sgn(Cd) Cd^2 -
 0.1 Cl^2, Kalman-filtered forces) reached the best static drag fastest, case II (the
 same reward, no filter) did worse, case III (-sgn(Cd) Cd^2, filtered) was slower. Here
 the three cases run on the simulated flow with Gaussian noise of std ``--sensor-noise``
-added to the observed (Cd, Cl), each as a run folder of the main job
-(``experiments.drag_reduction --case C``) under ``--out/case-C``, one after the other
-(each resumes if it is already there). Then one figure of the three learning curves
-(mean +-1 std over seeds of the true Cd and Cl over t >= t_start + 5) and a table.
-The options not listed here are the main job's (``--t-end``, ``--projections``, ...).
+added to the observed (Cd, Cl), one after the other.
+
+The run folder (one run protocol, ``experiments.runs``) belongs to this command and
+holds one sub-run folder per case, ``case-I``, ``case-II``, ``case-III``: each a full
+run of the main job's library (a run folder of ``experiments.drag_reduction
+--case C``, its own manifest, checkpoint and figures). ``--resume DIR`` continues the
+case that was running and then the others; a finished ablation has its table and
+figure rewritten. The static reference (Cd0, Cd*) is the sweep of the same flow
+(``--reference``, else ``runs/sweep-<preset>``), or else its two points measured once
+for all three cases (``reference_points.json`` in the ablation folder). Then one
+figure of the three learning curves (mean +-1 std over seeds of the true Cd and Cl in
+the late window), ``ablation.json`` and a table. The options not listed here are the
+main job's (``--t-end``, ``--projections``, ...).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import pathlib
 import sys
 
 import numpy as np
 
-from experiments import drag_reduction
+from experiments import cli, drag_reduction, runs
 
+COMMAND = "experiments.kalman_ablation"
 CASE_ORDER = ("I", "II", "III")
+LABELS = {
+    "I": "case I: drag-lift reward, Kalman filter",
+    "II": "case II: drag-lift reward, no filter",
+    "III": "case III: drag reward, Kalman filter",
+}
+
+
+def case_folder(case: str) -> str:
+    return f"case-{case}"
 
 
 def build_parser():
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.kalman_ablation",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = cli.make_parser("python -m experiments.kalman_ablation", __doc__)
     drag_reduction.add_common_arguments(p)
-    p.add_argument("--explore-std", type=float, default=0.1)
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/ablation"))
     p.set_defaults(seeds=5, sensor_noise=2.0)
     return p
 
 
-def table(out: pathlib.Path, target: float | None) -> list[dict]:
+def settings_from_args(args) -> dict:
+    """The three cases' settings (as dicts, the manifest's ``settings``), checked
+    with everything checkable before computing."""
+    from experiments.flow_control import Settings
+
+    cases = {}
+    for case in CASE_ORDER:
+        s = Settings(**drag_reduction.common_settings(args), case=case)
+        cases[case_folder(case)] = s.to_dict()
+    drag_reduction.check_before_computing(s, args)
+    return cases
+
+
+def cases_of(stored: dict) -> dict:
+    from experiments.flow_control import Settings
+
+    return {
+        c: Settings.from_dict(stored[case_folder(c)], where=case_folder(c))
+        for c in CASE_ORDER
+    }
+
+
+def table(out, target: float | None) -> list[dict]:
     """Per case: mean +- std over seeds of Cd in the first and last episodes, and the
     first episode whose Cd reaches ``target`` per seed."""
     from experiments.flow_control import read_metrics
 
     rows = []
     for case in CASE_ORDER:
-        metrics = read_metrics(out / f"case-{case}" / "metrics.csv")
+        metrics = read_metrics(out / case_folder(case) / "metrics.csv")
         n_ep = max(r["episode"] for r in metrics)
         n_seeds = max(r["seed"] for r in metrics) + 1
         cd = np.full((n_ep, n_seeds), np.nan)
@@ -73,71 +106,148 @@ def table(out: pathlib.Path, target: float | None) -> list[dict]:
     return rows
 
 
+def _reference(prep, settings, progress: bool) -> dict | None:
+    """The sweep of the same flow, or its two points measured once in the ablation
+    folder (``reference_points.json``) for all three cases."""
+    from experiments import flow_control
+
+    ref = flow_control.find_reference(settings, prep.args.reference)
+    if ref is None:
+        ref = flow_control.static_points(
+            settings,
+            prep.path,
+            progress=progress,
+            source="two static runs (eps 0 and the corner), measured once for the "
+            f"three cases in {prep.path}",
+        )
+    return ref
+
+
 def main(argv=None) -> int:
-    from experiments.flow_control import SettingsError, find_reference, run
-    from experiments.flow_control_plots import compare_runs
+    from experiments import flow_control
+    from jaxflow.wake import check_cache_dir
 
     parser = build_parser()
-    args = parser.parse_args(argv)
-    cases = {}
-    try:
-        drag_reduction.check_args(args)
-        for case in CASE_ORDER:
-            ns = argparse.Namespace(**vars(args), case=case, reward=None, filter=None)
-            cases[case] = drag_reduction.settings_from_args(ns)
-            cases[case].task()  # validates the flow before anything is computed
-        ref = find_reference(cases["I"], args.reference)
-    except SettingsError as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
-    if args.distributed:
-        import jax
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            COMMAND,
+            build=settings_from_args,
+            default_dir=lambda a, s: cli.default_run_dir("ablation"),
+            free=drag_reduction.FREE,
+        )
+        args = prep.args
+        cases = cases_of(prep.settings)
+        check_cache_dir()
+        subs = {c: prep.path / case_folder(c) for c in CASE_ORDER}
+        if prep.resumed:  # each case's own folder, checked before computing
+            for c, folder in subs.items():
+                if (folder / runs.MANIFEST).is_file():
+                    sub = runs.open_resume(folder, flow_control.DRAG_COMMAND)
+                    runs.check_settings_match(sub, cases[c].to_dict())
+                    flow_control.check_stored(sub, cases[c])
+        if args.distributed:
+            import jax
 
-        jax.distributed.initialize()
-    for case, settings in cases.items():
-        run_dir = args.out / f"case-{case}"
-        resume = (run_dir / "config.json").is_file()
-        print(f"case {case}: {'resuming' if resume else 'starting'} {run_dir}")
-        try:
-            run(
-                settings,
-                run_dir,
-                resume=resume,
-                progress=not args.no_progress,
-                reference=args.reference,
-            )
-        except SettingsError as err:
-            parser.exit(2, f"{parser.prog}: error: {err}\n")
+            jax.distributed.initialize()
+        progress = not args.no_progress
+        run = prep.start(
+            total=len(CASE_ORDER),
+            unit="cases",
+            extra={
+                **flow_control.manifest_extra(cases["I"]),
+                "cases": {c: case_folder(c) for c in CASE_ORDER},
+            },
+        )
+        with run:
+            ref = _reference(prep, cases["I"], progress)
+            needed = [
+                n for n in [flow_control.REFERENCE_POINTS] if run.file(n).is_file()
+            ]
+            for k, case in enumerate(CASE_ORDER):
+                folder = subs[case]
+                resume = (folder / runs.MANIFEST).is_file()
+                print(
+                    f"case {case}: {'resuming' if resume else 'starting'} {folder}",
+                    flush=True,
+                )
+                flow_control.run(
+                    cases[case],
+                    folder,
+                    resume=resume,
+                    progress=progress,
+                    reference=ref if ref is not None else False,
+                    stop_after=args.stop_after,
+                )
+                state = runs.read_json(folder / runs.MANIFEST)["state"]
+                if state.get("status") != "finished":  # stopped early (stop_after)
+                    print(
+                        f"stopped in case {case}; continue with: {parser.prog} "
+                        f"--resume {prep.path}"
+                    )
+                    return 0
+                needed.append(f"{case_folder(case)}/{runs.MANIFEST}")
+                needed.append(f"{case_folder(case)}/metrics.csv")
+                run.progress(k + 1, files=needed)
+            result = report(run, args, cases, ref)
+            run.finish()
+        runs.write_output_json(args.json, result)
+    print_table(result)
+    return 0
+
+
+def report(run: runs.Run, args, cases: dict, ref) -> dict:
+    """The ablation's table (``ablation.json``) and figure (``ablation.png``)."""
+    from experiments.flow_control import _atomic_text
+    from experiments.flow_control_plots import compare_runs
+
     target = None
     if ref is not None:
         target = ref["cd0"] - 0.95 * (ref["cd0"] - ref["best"]["cd"])
-    rows = table(args.out, target)
-    labels = {
-        "I": "case I: drag-lift reward, Kalman filter",
-        "II": "case II: drag-lift reward, no filter",
-        "III": "case III: drag reward, Kalman filter",
-    }
+    rows = table(run.path, target)
+    s = cases["I"]
     fig = compare_runs(
-        [args.out / f"case-{c}" for c in CASE_ORDER],
-        [labels[c] for c in CASE_ORDER],
+        [run.path / case_folder(c) for c in CASE_ORDER],
+        [LABELS[c] for c in CASE_ORDER],
         ref,
-        args.out / "ablation.png",
-        title=f"Kalman ablation, sensor noise std {args.sensor_noise:g}, "
-        f"{args.seeds} seeds",
+        run.path / "ablation.png",
+        title=f"Kalman ablation, sensor noise std {s.sensor_noise:g}, {s.seeds} seeds",
+        cd_label=f"Cd (true, t ≥ {s.t_late:g})",
     )
-    result = {"sensor_noise": args.sensor_noise, "target_cd_95": target, "cases": rows}
-    (args.out / "ablation.json").write_text(json.dumps(result, indent=2))
-    print(f"figure {fig}")
+    result = {
+        "sensor_noise": s.sensor_noise,
+        "seeds": s.seeds,
+        "episodes": s.episodes,
+        "reference": None
+        if ref is None
+        else {
+            "source": ref.get("source"),
+            "cd0": float(ref["cd0"]),
+            "cd_star": float(ref["best"]["cd"]),
+        },
+        "target_cd_95": target,
+        "cases": rows,
+        "run_dir": str(run.path),
+        "figure": str(fig),
+    }
+    _atomic_text(run.path / "ablation.json", json.dumps(result, indent=2))
+    return result
+
+
+def print_table(result: dict) -> None:
+    print(f"figure {result['figure']}")
     print(
         "| case | Cd, episode 1 | Cd, last episode | first episode at 95 %, per seed |"
     )
     print("|---|---|---|---|")
-    for r in rows:
+    for r in result["cases"]:
         m, s = r["cd_per_episode_mean"], r["cd_per_episode_std"]
         print(
             f"| {r['case']} | {m[0]:.3f} ± {s[0]:.3f} | {m[-1]:.3f} ± {s[-1]:.3f} "
             f"| {r['first_episode_reaching_95']} |"
         )
-    return 0
+    print(f"run folder {result['run_dir']}")
 
 
 if __name__ == "__main__":

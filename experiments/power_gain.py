@@ -1,6 +1,7 @@
 """TD3 maximises the power-gain efficiency eta on the simulated flow.
 
     python -m experiments.power_gain --seeds 5 --run-dir runs/power-paper
+    python -m experiments.power_gain --resume runs/power-paper
 
 Fan et al. (arXiv 2003.03419), Sec. 3.2: one action a sets eps2 = a eps_max = -eps1,
 and the reward is
@@ -13,7 +14,9 @@ of the same flow with the control cylinders at rest (10 D/U from the developed w
 at Re_D 500; ``--c-f tank`` takes the tank's 0.0097 at Re_d 1270). Exploration
 N(0, 0.01^2) as in the paper's power task. The run folder is the drag task's, with
 ``power_gain.png``: eta per episode over the static eta curve along eps1 = -eps2 (from
-the static sweep of the same flow when one exists).
+the static sweep of the same flow when one exists). The flow, task, learning and run
+folder options are the main job's (``experiments.drag_reduction --help``); its
+``--resume`` takes only a power_gain run folder.
 """
 
 from __future__ import annotations
@@ -21,30 +24,35 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments import drag_reduction
+from experiments import cli, drag_reduction
+
+COMMAND = "experiments.power_gain"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.power_gain",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    drag_reduction.add_common_arguments(p)
-    p.add_argument("--explore-std", type=float, default=0.01)
-    p.add_argument(
+    from jaxflow.envs.cylinders import FILTERS
+
+    p = cli.make_parser("python -m experiments.power_gain", __doc__)
+    drag_reduction.add_common_arguments(p, explore_std=0.01)
+    g = p.add_argument_group("power task")
+    g.add_argument(
         "--cd0",
         type=float,
         default=None,
         help="Cd0 in eta (default: measured, control cylinders at rest)",
     )
-    p.add_argument(
+    g.add_argument(
         "--c-f",
         default=None,
         help="skin-friction coefficient: a number, or 'tank' for 0.0097 "
         "(default: 0.027 / Re_d^(1/7) at the flow's Re)",
     )
-    p.add_argument("--filter", default="none", help="none (default) or kalman")
+    g.add_argument(
+        "--filter",
+        choices=FILTERS,
+        default="none",
+        help="Kalman filter on the observation",
+    )
     return p
 
 
@@ -62,7 +70,7 @@ def settings_from_args(args):
             raise SettingsError(
                 f"--c-f must be a number or 'tank', got {c_f!r}"
             ) from None
-    return Settings(
+    settings = Settings(
         **drag_reduction.common_settings(args),
         reward="power",
         filter=args.filter,
@@ -70,6 +78,8 @@ def settings_from_args(args):
         cd0=args.cd0,
         c_f=c_f,
     )
+    drag_reduction.check_before_computing(settings, args)
+    return settings
 
 
 def print_summary(results: dict) -> None:
@@ -77,10 +87,9 @@ def print_summary(results: dict) -> None:
 
     print(
         f"{results['episodes_done']} episodes; Cd0 = {results['cd0']:.4f}; last "
-        f"episode's mean over t >= t_start + 5 per seed: eta "
+        f"episode's mean over t >= {results['t_late']:g} per seed: eta "
         f"{np.round(results['eta_late_mean'][-1], 4).tolist()}, eps2 "
-        f"{np.round(results['eps2_late_mean'][-1], 3).tolist()}; run folder "
-        f"{results['run_dir']}"
+        f"{np.round(results['eps2_late_mean'][-1], 3).tolist()}"
     )
     if results.get("static_eta_max"):
         m = results["static_eta_max"]
@@ -88,6 +97,7 @@ def print_summary(results: dict) -> None:
             f"best static eta along eps1 = -eps2: {m['eta']:.4f} at eps2 = "
             f"{m['eps2']:.3f} (static sweep)"
         )
+    drag_reduction.print_files(results)
 
 
 def main(argv=None) -> int:
@@ -96,6 +106,7 @@ def main(argv=None) -> int:
         build_settings=settings_from_args,
         parser=build_parser(),
         describe=print_summary,
+        command=COMMAND,
     )
 
 

@@ -1,518 +1,86 @@
-"""The one run-folder protocol of every command that writes results.
+"""The one run-folder protocol, as every ``experiments`` command imports it.
 
-A run folder is created by one command and belongs to it. Its manifest,
-``config.json``, is written first and atomically, before any computing, and rewritten
-(atomically) whenever the run's state changes:
-
-* ``command``: the command that made it (``experiments.drag_reduction``, ...);
-* ``argv`` and ``options``: what was typed and every parsed option (defaults too);
-* ``settings``: the command's resolved settings (every field);
-* ``scheme``: the numerics' version (``jaxflow.wake.SCHEME_VERSION``);
-* ``packages``, ``devices``, ``host``, ``pid``;
-* ``state``: ``status`` (``running``, ``finished``, ``failed``), ``error`` (the error
-  line of a failed run), ``done``/``total`` with their ``unit`` (episodes, points,
-  tows), and ``files`` that a resume needs once ``done > 0``;
-* whatever else the command adds (``flow``, ``task``, ...).
-
-The rules (issue "one run protocol"):
-
-* a new run takes a folder that does not exist or is empty; anything else is refused
-  with one line naming what is there; ``''`` is refused;
-* ``--resume DIR`` is the one way to continue: it refuses a folder of another command
-  (naming both), refuses an option typed beside it whose value differs from the stored
-  one (judged by what was typed, not by comparing with defaults), and when the manifest
-  says ``done > 0`` but a file the resume needs is missing or unreadable, stops with one
-  line naming the file: never a silent restart;
-* every check that can be made before computing is made before computing
-  (:func:`check_output_file`, :func:`check_memory`, the cache folder).
-
-Errors are :class:`RunError`, a ``ValueError`` whose message is one line; an entry
-point prints it as ``prog: error: ...`` and exits 2 (:func:`experiments.cli.fail`).
+The protocol itself (the manifest, the rules of a new run and of ``--resume``, the
+checks made before computing, :class:`RunError`) lives in ``agents/runfolder.py``, so
+that ``agents.serve`` follows the same rules without importing ``experiments``; read
+its docstring. This module re-exports it unchanged (the same objects), and
+:func:`check_memory` reads this module's :func:`total_memory`, so a test can patch it
+here.
 """
 
 from __future__ import annotations
 
-import argparse
-import copy
-import json
-import os
-import pathlib
-import socket
-import time
-from collections.abc import Iterable, Sequence
-from importlib import metadata as importlib_metadata
+from agents import runfolder as _runfolder
+from agents.runfolder import (
+    MANIFEST,
+    PACKAGES,
+    PROTOCOL_OPTIONS,
+    STATUSES,
+    HelpFormatter,
+    Run,
+    RunError,
+    # private, as experiments.runs always had them (the commands use _json_value)
+    _alive,  # noqa: F401
+    _describe,  # noqa: F401
+    _json_value,  # noqa: F401
+    _like,  # noqa: F401
+    _show,  # noqa: F401
+    _suppress_defaults,  # noqa: F401
+    _writable_parent,  # noqa: F401
+    atomic_write_text,
+    check_new,
+    check_output_file,
+    check_resume_options,
+    check_settings_match,
+    create,
+    environment,
+    error_line,
+    json_value,
+    live_pid,
+    mark_resumed,
+    new_manifest,
+    open_resume,
+    option_flag,
+    read_json,
+    read_manifest,
+    total_memory,
+    typed_options,
+    write_output_json,
+)
 
-MANIFEST = "config.json"
-#: Packages whose versions every manifest records.
-PACKAGES = ("jaxflow-rl", "jax", "jaxlib", "flax", "optax", "chex", "numpy")
-#: Options of the protocol itself: free beside ``--resume`` (they say where and how
-#: to show the results, not what is computed).
-PROTOCOL_OPTIONS = frozenset({"run_dir", "resume", "json", "no_progress", "plot"})
-STATUSES = ("running", "finished", "failed")
-
-
-class RunError(ValueError):
-    """A run folder, an output path or a resource check refuses the run (one line)."""
-
-
-# -- small helpers ------------------------------------------------------------------
-
-
-def atomic_write_text(path: pathlib.Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename)."""
-    from agents.checkpoint import atomic_write
-
-    atomic_write(pathlib.Path(path), text.encode())
-
-
-def _json_value(x):
-    if isinstance(x, pathlib.PurePath):
-        return str(x)
-    if isinstance(x, tuple | list):
-        return [_json_value(v) for v in x]
-    if isinstance(x, dict):
-        return {str(k): _json_value(v) for k, v in x.items()}
-    if hasattr(x, "item") and callable(x.item):  # numpy scalars
-        return x.item()
-    if x is None or isinstance(x, bool | int | float | str):
-        return x
-    return str(x)
-
-
-def read_json(path: pathlib.Path, what: str = "file") -> dict:
-    """A JSON file's object, or :class:`RunError` naming the file (missing, empty,
-    truncated or not an object)."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise RunError(f"{what} {path} is missing")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        reason = getattr(err, "msg", None) or type(err).__name__
-        raise RunError(f"{what} {path} is unreadable ({reason})") from None
-    if not isinstance(data, dict):
-        raise RunError(f"{what} {path} is not a JSON object")
-    return data
-
-
-def _writable_parent(path: pathlib.Path) -> pathlib.Path:
-    probe = path
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    return probe
-
-
-def check_output_file(path, flag: str) -> pathlib.Path | None:
-    """An output file named by ``flag`` (``--json``, ``--plot``): not a folder, its
-    parent an existing writable folder; checked before any computing."""
-    if path is None:
-        return None
-    path = pathlib.Path(path)
-    if str(path) in ("", "."):
-        raise RunError(f"{flag}: an empty path")
-    if path.is_dir():
-        raise RunError(f"{flag} {path} is a directory; give a file name")
-    parent = path.parent if str(path.parent) else pathlib.Path(".")
-    if not parent.is_dir():
-        raise RunError(f"{flag} {path}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK) or (
-        path.exists() and not os.access(path, os.W_OK)
-    ):
-        raise RunError(f"{flag} {path} is not writable")
-    return path
-
-
-def write_output_json(path, data) -> None:
-    """``--json PATH``: the results, written atomically."""
-    if path is not None:
-        atomic_write_text(pathlib.Path(path), json.dumps(_json_value(data), indent=2))
-
-
-def total_memory() -> int:
-    """Physical memory of this machine in bytes (0 if unknown)."""
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 0
+__all__ = [
+    "MANIFEST",
+    "PACKAGES",
+    "PROTOCOL_OPTIONS",
+    "STATUSES",
+    "HelpFormatter",
+    "Run",
+    "RunError",
+    "atomic_write_text",
+    "check_memory",
+    "check_new",
+    "check_output_file",
+    "check_resume_options",
+    "check_settings_match",
+    "create",
+    "environment",
+    "error_line",
+    "json_value",
+    "live_pid",
+    "mark_resumed",
+    "new_manifest",
+    "open_resume",
+    "option_flag",
+    "read_json",
+    "read_manifest",
+    "total_memory",
+    "typed_options",
+    "write_output_json",
+]
 
 
 def check_memory(nbytes: float, what: str, *, fraction: float = 0.8) -> None:
-    """Refuse a run that would need more than ``fraction`` of the machine's memory,
-    with the numbers (``what`` says what needs it: "5 seeds x (buffer + flow)")."""
-    have = total_memory()
-    if have and nbytes > fraction * have:
-        raise RunError(
-            f"{what} needs about {nbytes / 2**30:.1f} GiB; this machine has "
-            f"{have / 2**30:.1f} GiB (limit {fraction:.0%} of it)"
-        )
-
-
-def environment() -> dict:
-    """Package versions, devices, host and process of this run."""
-    import jax
-
-    versions = {}
-    for name in PACKAGES:
-        try:
-            versions[name] = importlib_metadata.version(name)
-        except importlib_metadata.PackageNotFoundError:
-            versions[name] = None
-    return {
-        "packages": versions,
-        "devices": [str(d) for d in jax.devices()],
-        "processes": jax.process_count(),
-        "host": socket.gethostname(),
-        "pid": os.getpid(),
-    }
-
-
-# -- what was typed -----------------------------------------------------------------
-
-
-def _suppress_defaults(parser: argparse.ArgumentParser) -> None:
-    parser._defaults.clear()
-    for action in parser._actions:
-        if action.dest != "help":
-            action.default = argparse.SUPPRESS
-        if isinstance(action, argparse._SubParsersAction):
-            for sub in action.choices.values():
-                _suppress_defaults(sub)
-
-
-def typed_options(parser: argparse.ArgumentParser, argv: Sequence[str]) -> set[str]:
-    """The destinations of the options actually typed in ``argv`` (defaults left
-    out), so a resume judges what the user gave, not what equals a default."""
-    quiet = copy.deepcopy(parser)
-    _suppress_defaults(quiet)
-    return set(vars(quiet.parse_args(list(argv))))
-
-
-def option_flag(parser: argparse.ArgumentParser, dest: str) -> str:
-    """The long flag of ``dest`` (``cells_per_d`` -> ``--cells-per-d``)."""
-    for action in parser._actions:
-        if action.dest == dest and action.option_strings:
-            return max(action.option_strings, key=len)
-    return dest
-
-
-# -- the run ------------------------------------------------------------------------
-
-
-def _describe(path: pathlib.Path) -> str:
-    """One line naming what a non-empty folder holds."""
-    manifest = path / MANIFEST
-    if manifest.is_file():
-        try:
-            command = json.loads(manifest.read_text()).get("command")
-        except (OSError, ValueError, AttributeError):
-            command = None
-        if command:
-            return f"a run of {command}"
-        return "a run folder without a recorded command (made before the run protocol)"
-    names = sorted(p.name for p in path.iterdir())
-    shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
-    return f"{len(names)} entries ({shown})"
-
-
-def check_new(path, command: str) -> pathlib.Path:
-    """The folder of a new run: absent or empty, writable; else :class:`RunError`."""
-    if path is None or str(path).strip() == "":
-        raise RunError("--run-dir: an empty path; name a folder for the run")
-    path = pathlib.Path(path)
-    if path.exists():
-        if not path.is_dir():
-            raise RunError(f"--run-dir {path} is a file, not a folder")
-        if any(path.iterdir()):
-            what = _describe(path)
-            hint = (
-                f"; use --resume {path} to continue it"
-                if what == f"a run of {command}"
-                else "; choose another --run-dir"
-            )
-            raise RunError(f"--run-dir {path} is not empty: it holds {what}{hint}")
-    probe = _writable_parent(path)
-    if not probe.is_dir() or not os.access(probe, os.W_OK):
-        raise RunError(f"--run-dir {path} is not writable ({probe})")
-    return path
-
-
-class Run:
-    """A run folder and its manifest; every change of state is written atomically."""
-
-    def __init__(self, path: pathlib.Path, manifest: dict, resumed: bool):
-        self.path = pathlib.Path(path)
-        self.manifest = manifest
-        self.resumed = resumed
-
-    # -- reading ----------------------------------------------------------------
-    @property
-    def command(self) -> str:
-        return self.manifest["command"]
-
-    @property
-    def settings(self) -> dict:
-        return self.manifest.get("settings", {})
-
-    @property
-    def options(self) -> dict:
-        return self.manifest.get("options", {})
-
-    @property
-    def state(self) -> dict:
-        return self.manifest["state"]
-
-    @property
-    def done(self) -> int:
-        return int(self.state.get("done", 0))
-
-    @property
-    def finished(self) -> bool:
-        return self.state.get("status") == "finished"
-
-    def file(self, name: str) -> pathlib.Path:
-        return self.path / name
-
-    # -- writing ----------------------------------------------------------------
-    def write(self) -> None:
-        self.manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        atomic_write_text(
-            self.path / MANIFEST, json.dumps(_json_value(self.manifest), indent=2)
-        )
-
-    def update(self, **fields) -> None:
-        """Merge ``fields`` into the manifest (top level) and write it."""
-        self.manifest.update(fields)
-        self.write()
-
-    def progress(self, done: int, *, files: Iterable[str] | None = None, **extra):
-        """``done`` units complete (and the files a resume then needs)."""
-        self.state["done"] = int(done)
-        if files is not None:
-            self.state["files"] = sorted(set(files))
-        self.state.update(extra)
-        self.write()
-
-    def finish(self, **extra) -> None:
-        self.state.update(status="finished", error=None, **extra)
-        self.write()
-
-    def fail(self, error: BaseException | str) -> None:
-        line = str(error).strip().splitlines()
-        text = f"{type(error).__name__}: {line[0] if line else ''}"
-        if isinstance(error, str):
-            text = error
-        self.state.update(status="failed", error=text)
-        self.write()
-
-    def __enter__(self) -> Run:
-        return self
-
-    def __exit__(self, kind, value, tb) -> bool:
-        # A run stopped by an exception is recorded as failed with its error line;
-        # Ctrl-C too (a kill -9 leaves "running", and a resume continues it).
-        if value is not None:
-            self.fail(value if kind is not KeyboardInterrupt else "interrupted")
-        return False
-
-    # -- resuming ---------------------------------------------------------------
-    def require(self, name: str, *, reader=None):
-        """A file the resume needs: missing or unreadable is one :class:`RunError`
-        line naming it (``reader(path)`` parses it; its error means unreadable)."""
-        path = self.path / name
-        if not path.is_file() or path.stat().st_size == 0:
-            raise RunError(
-                f"--resume {self.path}: the manifest records {self.done} "
-                f"{self.state.get('unit', 'units')} done but {path} is "
-                f"{'missing' if not path.exists() else 'empty'}; restore it or start "
-                "a new run"
-            )
-        if reader is None:
-            return path
-        try:
-            return reader(path)
-        except RunError:
-            raise
-        except Exception as err:  # noqa: BLE001 - any parse error means unreadable
-            line = str(err).strip().splitlines()
-            raise RunError(
-                f"--resume {self.path}: {path} is unreadable ("
-                f"{type(err).__name__}{': ' + line[0][:120] if line else ''}); "
-                "restore it or start a new run"
-            ) from None
-
-    def require_files(self) -> None:
-        """Every file the manifest lists as needed, once some work is done."""
-        if self.done > 0:
-            for name in self.state.get("files", []):
-                self.require(name)
-
-
-def create(
-    path,
-    command: str,
-    *,
-    settings: dict | None = None,
-    argv: Sequence[str] | None = None,
-    options: dict | None = None,
-    total: int | None = None,
-    unit: str = "episodes",
-    extra: dict | None = None,
-) -> Run:
-    """A new run folder with its manifest written first (status ``running``)."""
-    from jaxflow.wake import SCHEME_VERSION
-
-    path = check_new(path, command)
-    path.mkdir(parents=True, exist_ok=True)
-    manifest = {
-        "command": command,
-        "argv": list(argv) if argv is not None else None,
-        "options": _json_value(options or {}),
-        "settings": _json_value(settings or {}),
-        "scheme": SCHEME_VERSION,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        **environment(),
-        "state": {
-            "status": "running",
-            "error": None,
-            "done": 0,
-            "total": total,
-            "unit": unit,
-            "files": [],
-        },
-        **_json_value(extra or {}),
-    }
-    run = Run(path, manifest, resumed=False)
-    run.write()
-    return run
-
-
-def open_resume(path, command: str) -> Run:
-    """The run folder ``--resume DIR`` names, checked: a manifest of ``command``,
-    readable, with every file it needs. The manifest is marked running again."""
-    if path is None or str(path).strip() == "":
-        raise RunError("--resume: an empty path; name the run folder to continue")
-    path = pathlib.Path(path)
-    if not path.is_dir():
-        raise RunError(f"--resume {path}: no such folder")
-    manifest = read_json(path / MANIFEST, what=f"--resume {path}: manifest")
-    made_by = manifest.get("command")
-    if made_by is None:
-        raise RunError(
-            f"--resume {path}: the manifest names no command (a folder made before "
-            "the run protocol, or not a run folder); start a new run"
-        )
-    if made_by != command:
-        raise RunError(
-            f"--resume {path}: that folder is a run of {made_by}, not of {command}"
-        )
-    state = manifest.get("state")
-    if not isinstance(state, dict) or state.get("status") not in STATUSES:
-        raise RunError(f"--resume {path}: the manifest's state is unreadable")
-    from jaxflow.wake import SCHEME_VERSION
-
-    if manifest.get("scheme") != SCHEME_VERSION and int(state.get("done", 0)) > 0:
-        raise RunError(
-            f"--resume {path}: the run was made with numerics scheme "
-            f"{manifest.get('scheme')}, this code has {SCHEME_VERSION}; start a new run"
-        )
-    if (
-        state.get("status") == "running"
-        and manifest.get("host") == socket.gethostname()
-    ):
-        pid = manifest.get("pid")
-        if isinstance(pid, int) and pid != os.getpid() and _alive(pid):
-            raise RunError(
-                f"--resume {path}: the run is still running (process {pid} on this "
-                "machine)"
-            )
-    run = Run(path, manifest, resumed=True)
-    run.require_files()
-    return run
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    # A zombie or a recycled pid of another program still counts as alive here;
-    # the check is a guard against two live processes, not a lock.
-    try:
-        cmdline = pathlib.Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
-        return True
-    return b"python" in cmdline
-
-
-def mark_resumed(run: Run) -> None:
-    """Take over a resumed run: running again, under this process."""
-    run.manifest.update(environment())
-    run.state.update(status="running", error=None)
-    run.write()
-
-
-def check_resume_options(
-    parser: argparse.ArgumentParser,
-    run: Run,
-    args: argparse.Namespace,
-    typed: set[str],
-    *,
-    free: Iterable[str] = (),
-) -> argparse.Namespace:
-    """The stored options, with the protocol's and ``free`` ones as typed now.
-
-    An option typed beside ``--resume`` (other than ``free`` and the protocol's own)
-    whose value differs from the stored one is refused, naming the flag and both
-    values. Returns the namespace to build the run from: the stored options.
-    """
-    stored = run.options
-    free = set(free) | PROTOCOL_OPTIONS
-    current = _json_value(vars(args))
-    for dest in sorted(typed - free):
-        if dest not in stored:
-            raise RunError(
-                f"--resume {run.path}: {option_flag(parser, dest)} was not an option "
-                "of the stored run"
-            )
-        if current.get(dest) != stored[dest]:
-            raise RunError(
-                f"--resume {run.path}: {option_flag(parser, dest)} is "
-                f"{_show(stored[dest])} in the run folder but {_show(current[dest])} "
-                "here; continue without it, or start a new run"
-            )
-    merged = dict(vars(args))
-    for dest, value in stored.items():
-        if dest in free or dest not in merged:
-            continue
-        merged[dest] = _like(merged[dest], value)
-    return argparse.Namespace(**merged)
-
-
-def _show(v) -> str:
-    return "unset" if v is None else json.dumps(v)
-
-
-def _like(template, value):
-    """``value`` (from JSON) in the type of ``template`` (a parsed option)."""
-    if value is None or template is None:
-        return value
-    if isinstance(template, pathlib.PurePath):
-        return pathlib.Path(value)
-    if isinstance(template, tuple):
-        return tuple(value)
-    return value
-
-
-def check_settings_match(run: Run, settings: dict) -> None:
-    """The settings rebuilt from the stored options must equal the stored settings
-    (a default changed between versions would otherwise change a resumed run)."""
-    stored, now = run.settings, _json_value(settings)
-    for k in sorted(set(stored) | set(now)):
-        if stored.get(k) != now.get(k):
-            raise RunError(
-                f"--resume {run.path}: setting {k!r} is {_show(stored.get(k))} in the "
-                f"run folder but this version builds {_show(now.get(k))} from its "
-                "options; start a new run"
-            )
+    """:func:`agents.runfolder.check_memory` with this module's :func:`total_memory`
+    (looked up at call time, so ``monkeypatch.setattr(runs, "total_memory", ...)``
+    is what it sees)."""
+    _runfolder.check_memory(nbytes, what, fraction=fraction, have=total_memory())

@@ -1,22 +1,32 @@
 """The static-control sweep: constant (eps1, eps2) on a grid, as the paper's 169 tows.
 
-    python -m experiments.static_sweep --preset paper --out runs/sweep-paper
+    python -m experiments.static_sweep --preset paper
+    python -m experiments.static_sweep --resume runs/sweep-paper
 
 Fan et al. (2020) §3.1, Fig. 2: the mean drag and lift of the main cylinder over a
 13 x 13 grid of constant rotation rates. Each point starts from the developed wake
-(t = 80, cached), runs ``--t-settle`` D/U to let the wake adjust, then averages over
-``--t-average`` D/U. Points run as vmapped batches; every finished batch is appended to
-``table.csv`` at once, so a sweep that is killed continues where it stopped.
+(``--t-start``, 80 D/U, cached), runs ``--t-settle`` D/U to let the wake adjust, then
+averages over ``--t-average`` D/U. Points run as vmapped batches of ``--batch`` flows;
+every finished batch is appended to ``table.csv`` at once and recorded in the run's
+manifest, so a sweep that is stopped continues with ``--resume DIR`` where it stopped
+(``--batch``, ``--chunk`` and ``--no-plot`` may differ there; a resume of a finished
+sweep rewrites its summary and figure and computes nothing). The time step is the
+paper's 0.0075 D/U at 24 cells per D, elsewhere (unless ``--dt`` says) the learning
+commands' (``experiments.cli.default_dt`` with their 0.12 D/U control interval), so
+that they find this sweep as the reference of their flow.
 
-Outputs in the run folder: ``config.json``, ``table.csv``, ``summary.json`` (Cd0, the
-best static point Cd* and its eps, the eta curve along eps1 = -eps2 and its maximum) and
-``sweep.png`` (Cd and Cl maps with the Cl = 0 contour and a star at eps = 0, and eta).
+The run folder (default ``runs/sweep-<preset>``, where the learning commands look for
+their reference): ``config.json`` (the run's manifest, with the swept ``flow`` and the
+window ``n``, ``eps_max``, ``t_start``, ``t_settle``, ``t_average``), ``table.csv``,
+``summary.json`` (Cd0, the best static point Cd* and its eps, the eta curve along eps1 =
+-eps2 and its maximum) and ``sweep.png`` (Cd and Cl maps with the Cl = 0 contour and a
+star at eps = 0, and eta).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -26,9 +36,15 @@ import time
 
 import numpy as np
 
-from experiments.flow_control import add_immersion_argument
-from jaxflow.envs.cylinders import skin_friction_coefficient
+from experiments import cli, runs
+from experiments.settings import SettingsBase, SettingsError
+from jaxflow import validate
+from jaxflow.envs.cylinders import PRESETS, skin_friction_coefficient
 
+COMMAND = "experiments.static_sweep"
+TABLE = "table.csv"
+SUMMARY = "summary.json"
+FIGURE = "sweep.png"
 COLUMNS = [
     "eps1",
     "eps2",
@@ -42,74 +58,114 @@ COLUMNS = [
 #: The tank's C_f (Fan et al. 2020): 0.027 / Re_d^(1/7) at Re_d = 1270. The sweep's
 #: eta uses the same formula at the swept flow's Re_d unless told otherwise.
 C_F_TANK = 0.0097
+#: Largest |eps| the flows are built for (FlowConfig.max_rotation of the presets).
+EPS_LIMIT = 5.0
+#: Rough device memory of one flow of a vmapped batch, in arrays of the grid's size
+#: (state, masks, the pressure solve's and the step's temporaries).
+ARRAYS_PER_FLOW = 64
 
 
-def build_parser():
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.static_sweep",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--preset", choices=["paper", "published_code"], default="paper")
-    p.add_argument("--n", type=int, default=13, help="points per axis (odd keeps 0)")
-    p.add_argument("--eps-max", type=float, default=5.0)
-    p.add_argument("--t-start", type=float, default=80.0)
-    p.add_argument("--t-settle", type=float, default=5.0)
-    p.add_argument("--t-average", type=float, default=10.0)
-    p.add_argument("--batch", type=int, default=4, help="flows per vmapped batch")
-    p.add_argument("--chunk", type=int, default=400, help="solver steps per jit call")
-    p.add_argument("--cells-per-d", type=int, default=None)
-    p.add_argument("--domain", default=None, help="LxH in D")
-    p.add_argument("--re", type=float, default=None)
-    p.add_argument(
-        "--projections",
-        type=int,
-        choices=[1, 2],
-        default=None,
-        help="pressure solves per step (default: the FlowConfig default)",
-    )
-    add_immersion_argument(p)
-    p.add_argument("--out", type=pathlib.Path, default=None)
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--no-plot", action="store_true")
-    return p
+@dataclasses.dataclass(frozen=True)
+class SweepSettings(SettingsBase):
+    """What the sweep measures (``--batch`` and ``--chunk`` only say how)."""
 
+    preset: str = "paper"
+    cells_per_d: int = 24
+    re: float | None = None
+    domain: tuple[float, ...] | None = None  # (length, height) in D
+    immersion: str | None = None
+    dt: float | None = None  # None: experiments.cli.default_dt
+    projections: int | None = None  # None: the FlowConfig default
+    n: int = 13
+    eps_max: float = 5.0
+    t_start: float = 80.0
+    t_settle: float = 5.0
+    t_average: float = 10.0
 
-def sweep_config(args):
-    from jaxflow.config import paper, published_code
+    def check(self) -> None:
+        from experiments.simulate import check_flow_fields
 
-    changes = {"max_rotation": args.eps_max}
-    if args.cells_per_d is not None:
-        changes["cells_per_d"] = args.cells_per_d
-    if args.domain is not None:
-        changes["length"], changes["height"] = (
-            float(x) for x in args.domain.split("x")
+        check_flow_fields(self)
+        if self.n < 1 or self.n % 2 == 0:
+            raise SettingsError(
+                f"n must be an odd integer >= 1 (the grid must hold eps = 0 for Cd0), "
+                f"got {self.n}"
+            )
+        validate.number("eps_max", self.eps_max, error=SettingsError)
+        if not 0 <= self.eps_max <= EPS_LIMIT:
+            raise SettingsError(
+                f"eps_max must be in [0, {EPS_LIMIT:g}] (the flows' largest rotation "
+                f"rate), got {self.eps_max:g}"
+            )
+        if not self.t_start > 0:
+            raise SettingsError(
+                f"t_start must be > 0 (every point starts from the developed wake "
+                f"there), got {self.t_start:g}"
+            )
+        validate.number("t_settle", self.t_settle, low=0, error=SettingsError)
+        if not self.t_average > 0:
+            raise SettingsError(f"t_average must be > 0, got {self.t_average:g}")
+
+    def flow_config(self):
+        """The swept flow (its ``max_rotation`` is ``eps_max``); SettingsError if
+        refused."""
+        from jaxflow.config import PRESETS as FLOWS
+
+        changes = {
+            "cells_per_d": self.cells_per_d,
+            "max_rotation": self.eps_max,
+            "dt": self.dt,
+        }
+        if self.re is not None:
+            changes["re"] = self.re
+        if self.domain is not None:
+            changes["length"], changes["height"] = self.domain
+        if self.immersion is not None:
+            changes["immersion"] = self.immersion
+        if self.projections is not None:
+            changes["projections"] = self.projections
+        # the learning commands' step (a whole number per control interval), so
+        # that their flow is this sweep's and they find it as their reference
+        return cli.build_flow(
+            FLOWS[self.preset], changes, interval=cli.ACTION_INTERVAL
         )
-    if args.re is not None:
-        changes["re"] = args.re
-    if args.projections is not None:
-        changes["projections"] = args.projections
-    if args.immersion is not None:
-        changes["immersion"] = args.immersion
-    return (paper if args.preset == "paper" else published_code)(**changes)
+
+    def window_steps(self, dt: float) -> tuple[int, int]:
+        """``(n_settle, n_average)`` solver steps; the start and the average refused
+        off the time grid (below one step)."""
+        if int(round(self.t_start / dt)) < 1:
+            raise SettingsError(
+                f"t_start = {self.t_start:g} is below one time step (dt = {dt:g}): the "
+                "developed wake exists at whole steps n dt, n >= 1"
+            )
+        n_average = int(round(self.t_average / dt))
+        if n_average < 1:
+            raise SettingsError(
+                f"t_average = {self.t_average:g} is shorter than one time step "
+                f"(dt = {dt:g})"
+            )
+        return int(round(self.t_settle / dt)), n_average
 
 
 def grid_points(n: int, eps_max: float) -> np.ndarray:
-    """All (eps1, eps2) pairs, eps1 varying slowest: ``(n * n, 2)``."""
-    e = np.linspace(-eps_max, eps_max, n)
+    """All (eps1, eps2) pairs, eps1 varying slowest: ``(n * n, 2)`` (n = 1: eps = 0,
+    not linspace's lone -eps_max)."""
+    e = np.linspace(-eps_max, eps_max, n) if n > 1 else np.zeros(1)
     e1, e2 = np.meshgrid(e, e, indexing="ij")
     return np.stack([e1.ravel(), e2.ravel()], axis=1)
 
 
-def same_sweep(stored: dict, current: dict) -> bool:
-    """Whether a run folder's ``config.json`` describes the sweep about to run.
+def point_key(eps1, eps2) -> tuple[float, float]:
+    return (round(float(eps1), 6), round(float(eps2), 6))
 
-    Flow-config fields added since the folder was written compare at their defaults, so
-    a newer version of the code can still resume an older sweep, unless the numerics'
-    scheme version (``jaxflow.wake.SCHEME_VERSION``) differs.
+
+def same_flow(stored: dict, current: dict) -> bool:
+    """Whether a stored flow (a run folder's ``flow``) is the flow about to run.
+
+    Flow-config fields added since the folder was written compare at their defaults,
+    so a newer version of the code can still resume an older sweep (the numerics'
+    scheme version is checked by the run protocol).
     """
-    import dataclasses
-
     from jaxflow.config import FlowConfig
 
     defaults = {
@@ -117,13 +173,9 @@ def same_sweep(stored: dict, current: dict) -> bool:
         for f in dataclasses.fields(FlowConfig)
         if f.default is not dataclasses.MISSING
     }
+    base = json.loads(json.dumps(defaults))
     a, b = json.loads(json.dumps(stored)), json.loads(json.dumps(current))
-    for m in (a, b):
-        m["flow"] = {**json.loads(json.dumps(defaults)), **m.get("flow", {})}
-        # A folder from before the wake cache's scheme version was recorded is scheme
-        # 1: its rows came from other numerics, whatever its flow fields say.
-        m.setdefault("scheme", 1)
-    return a == b
+    return {**base, **a} == {**base, **b}
 
 
 def columns(config) -> list[str]:
@@ -136,10 +188,33 @@ def columns(config) -> list[str]:
 
 
 def read_table(path: pathlib.Path) -> list[dict]:
+    """The rows of a sweep's ``table.csv`` ([] if there is none)."""
+    path = pathlib.Path(path)
     if not path.exists():
         return []
     with path.open() as f:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def read_table_checked(path: pathlib.Path, fields: list[str]) -> list[dict]:
+    """The rows of a table a resume continues: ``ValueError`` on anything but whole
+    rows of finite numbers under the header ``fields`` (a truncated last line, another
+    sweep's columns)."""
+    text = pathlib.Path(path).read_text()
+    if not text.endswith("\n"):
+        raise ValueError("its last line is cut off")
+    reader = csv.DictReader(text.splitlines())
+    if reader.fieldnames != fields:
+        raise ValueError(f"columns {reader.fieldnames}, expected {fields}")
+    rows = []
+    for k, row in enumerate(reader, start=2):
+        if None in row or any(v is None for v in row.values()):
+            raise ValueError(f"line {k} has {len(row)} fields")
+        values = {c: float(v) for c, v in row.items()}
+        if not all(math.isfinite(v) for v in values.values()):
+            raise ValueError(f"line {k} is not finite")
+        rows.append(values)
+    return rows
 
 
 def append_rows(path: pathlib.Path, rows: list[dict], fields=COLUMNS):
@@ -154,6 +229,13 @@ def append_rows(path: pathlib.Path, rows: list[dict], fields=COLUMNS):
         os.fsync(f.fileno())
 
 
+def flow_bytes(config) -> int:
+    """About the device memory one flow of a batch needs."""
+    grid = config.grid
+    itemsize = 8 if config.dtype == "float64" else 4
+    return ARRAYS_PER_FLOW * (grid.nx + 1) * (grid.ny + 1) * itemsize
+
+
 def make_batch_runner(config, n_settle: int, n_average: int, chunk: int):
     """``run(wake, rotations) -> stats`` for a batch of constant rotations.
 
@@ -166,6 +248,10 @@ def make_batch_runner(config, n_settle: int, n_average: int, chunk: int):
 
     from jaxflow.solver import Forces, check_finite, make_rollout
 
+    if n_average < 1 or n_settle < 0:
+        raise ValueError(
+            f"need n_average >= 1 and n_settle >= 0 steps, got {n_average}, {n_settle}"
+        )
     total = n_settle + n_average
     rollouts = {}
 
@@ -297,106 +383,220 @@ def plot(rows: list[dict], summary: dict, path: pathlib.Path, title: str):
     plt.close(fig)
 
 
-def main(argv=None) -> dict:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.n < 1 or args.n % 2 == 0:
-        parser.error(f"--n must be an odd integer >= 1 (the grid must hold eps = 0 "
-                     f"for Cd0), got {args.n}")
-    for name in ("batch", "chunk"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    finite = (args.t_average, args.t_settle, args.t_start, args.eps_max)
-    if not all(math.isfinite(v) for v in finite):
-        parser.error("--t-average, --t-settle, --t-start and --eps-max must be finite")
-    if args.t_average <= 0 or args.t_settle < 0 or args.t_start <= 0:
-        parser.error("--t-average and --t-start must be > 0, --t-settle >= 0")
-    if not 0 <= args.eps_max <= 5.0:
-        parser.error(f"--eps-max must be in [0, 5], got {args.eps_max}")
-    try:
-        config = sweep_config(args)
-    except ValueError as e:
-        parser.exit(2, f"{parser.prog}: error: {e}\n")
+def build_parser():
+    p = cli.make_parser("python -m experiments.static_sweep", __doc__)
+    cli.add_flow_arguments(p, presets=PRESETS)
+    g = p.add_argument_group("sweep")
+    g.add_argument(
+        "--projections",
+        type=int,
+        choices=[1, 2],
+        default=None,
+        help="pressure solves per step (default: the FlowConfig default, 2)",
+    )
+    g.add_argument(
+        "--n",
+        type=int,
+        default=13,
+        help="points per axis, odd (the grid holds eps = 0 for Cd0)",
+    )
+    g.add_argument(
+        "--eps-max",
+        type=float,
+        default=5.0,
+        help=f"the grid spans [-eps_max, eps_max]^2 (<= {EPS_LIMIT:g})",
+    )
+    g.add_argument(
+        "--t-start",
+        type=float,
+        default=80.0,
+        help="the developed wake every point starts from, D/U (cached)",
+    )
+    g.add_argument(
+        "--t-settle",
+        type=float,
+        default=5.0,
+        help="D/U after the start before averaging",
+    )
+    g.add_argument(
+        "--t-average",
+        type=float,
+        default=10.0,
+        help="length of the averaging window, D/U, after the settling",
+    )
+    g.add_argument(
+        "--batch",
+        type=cli.positive_int,
+        default=4,
+        help="flows per vmapped batch (at most the points; may differ on --resume)",
+    )
+    g.add_argument(
+        "--chunk",
+        type=cli.positive_int,
+        default=400,
+        help="solver steps per jit call (may differ on --resume)",
+    )
+    g.add_argument("--no-plot", action="store_true", help="no sweep.png")
+    cli.add_run_arguments(p, run_dir_default="runs/sweep-<preset>")
+    return p
+
+
+#: Options that say how, not what: free beside --resume (kept as stored unless typed).
+FREE = ("batch", "chunk", "no_plot")
+
+
+def build_settings(args) -> SweepSettings:
+    """The sweep's settings, its flow and window checked (SettingsError, one line)."""
+    s = SweepSettings(
+        preset=args.preset,
+        cells_per_d=args.cells_per_d,
+        re=args.re,
+        domain=args.domain,
+        immersion=args.immersion,
+        dt=args.dt,
+        projections=args.projections,
+        n=args.n,
+        eps_max=args.eps_max,
+        t_start=args.t_start,
+        t_settle=args.t_settle,
+        t_average=args.t_average,
+    )
+    s.window_steps(s.flow_config().dt)
+    return s
+
+
+def default_dir(args, settings: SweepSettings) -> pathlib.Path:
+    """``runs/sweep-<preset>``: where ``flow_control.sweep_reference`` looks."""
+    return pathlib.Path("runs") / f"sweep-{settings.preset}"
+
+
+def _stored_rows(run: runs.Run, config, points) -> list[dict]:
+    """The rows a resumed sweep holds: read through the manifest (a missing or
+    unreadable table with points recorded done is one line naming it), on the grid."""
+    path = run.file(TABLE)
+    fields = columns(config)
+    if run.done == 0 and not (path.is_file() and path.stat().st_size > 0):
+        return []
+    rows = run.require(TABLE, reader=lambda p: read_table_checked(p, fields))
+    grid = {point_key(*p) for p in points}
+    seen = set()
+    for r in rows:
+        key = point_key(r["eps1"], r["eps2"])
+        if key not in grid or key in seen:
+            raise runs.RunError(
+                f"--resume {run.path}: {path} holds eps = {key}, "
+                f"{'twice' if key in seen else 'not a point of this grid'}; restore "
+                "it or start a new run"
+            )
+        seen.add(key)
+    if len(rows) < run.done:
+        raise runs.RunError(
+            f"--resume {run.path}: the manifest records {run.done} points done but "
+            f"{path} holds {len(rows)}; restore it or start a new run"
+        )
+    return rows
+
+
+def run_sweep(prep: cli.Prepared) -> dict:
+    """The sweep of a prepared command line (new or resumed)."""
     from tqdm.auto import tqdm
 
-    from jaxflow.wake import developed_wake
+    from jaxflow import wake
 
-    out = args.out or pathlib.Path("runs") / f"sweep-{config.name}"
-    out.mkdir(parents=True, exist_ok=True)
-    from jaxflow.wake import SCHEME_VERSION
-
-    meta = {
-        "scheme": SCHEME_VERSION,
-        "flow": config.to_dict(),
-        "n": args.n,
-        "eps_max": args.eps_max,
-        "t_start": args.t_start,
-        "t_settle": args.t_settle,
-        "t_average": args.t_average,
-    }
-    meta_path = out / "config.json"
-    if meta_path.exists():
-        if not same_sweep(json.loads(meta_path.read_text()), meta):
-            raise SystemExit(
-                f"error: {out} holds a sweep with another configuration or from "
-                "older numerics; choose another --out"
-            )
-    else:
-        meta_path.write_text(json.dumps(meta, indent=2))
-    table_path = out / "table.csv"
-    rows = read_table(table_path)
-    points = grid_points(args.n, args.eps_max)
-    done = {(round(r["eps1"], 6), round(r["eps2"], 6)) for r in rows}
-    todo = np.array([p for p in points if (round(p[0], 6), round(p[1], 6)) not in done])
-    n_settle = int(round(args.t_settle / config.dt))
-    n_average = int(round(args.t_average / config.dt))
-    print(
-        f"{config.name}: {len(points)} points, {len(rows)} done, "
-        f"{n_settle + n_average} steps each, batches of {args.batch} -> {out}",
-        file=sys.stderr,
+    args, s = prep.args, prep.settings
+    config = s.flow_config()
+    n_settle, n_average = s.window_steps(config.dt)
+    points = grid_points(s.n, s.eps_max)
+    batch = min(args.batch, len(points))
+    runs.check_memory(
+        batch * flow_bytes(config),
+        f"--batch {batch} flows x ({config.grid.nx} x {config.grid.ny} cells)",
     )
-    start = time.perf_counter()
-    if len(todo):
-        wake = developed_wake(config, args.t_start, progress=not args.no_progress)
-        run = make_batch_runner(config, n_settle, n_average, args.chunk)
-        bar = tqdm(
-            total=len(todo) * (n_settle + n_average),
-            unit="step",
-            disable=args.no_progress,
-            desc="sweep",
-        )
-        for b0 in range(0, len(todo), args.batch):
-            eps = todo[b0 : b0 + args.batch]
-            pad = args.batch - len(eps)  # keep one compiled batch shape
-            padded = np.concatenate([eps, np.repeat(eps[-1:], pad, axis=0)])
-            rot = np.concatenate([np.zeros((args.batch, 1)), padded], axis=1)
-            k = len(eps)
-            stats = run(wake, rot, lambda n, k=k: bar.update(n * k))
-            new = [
-                {
-                    "eps1": float(e[0]),
-                    "eps2": float(e[1]),
-                    **{k: float(v[i]) for k, v in stats.items()},
-                }
-                for i, e in enumerate(eps)
-            ]
-            append_rows(table_path, new, columns(config))
-            rows.extend(new)
-        bar.close()
-    wall = time.perf_counter() - start
-    summary_path = out / "summary.json"
-    before = 0.0
-    if summary_path.exists():  # a resumed sweep adds to the time already spent
-        before = json.loads(summary_path.read_text()).get("wall_time_s_total", 0.0)
-    d_ratio = config.bodies[1].d / config.bodies[0].d
-    c_f = skin_friction_coefficient(config.re * d_ratio)
-    summary = summarise(rows, args.eps_max, d_ratio, c_f)
-    summary["wall_time_s_this_run"] = wall
-    summary["wall_time_s_total"] = before + wall
-    summary["points_this_run"] = int(len(todo))
-    summary_path.write_text(json.dumps(summary, indent=2))
-    if not args.no_plot:
-        plot(rows, summary, out / "sweep.png", config.name)
+    wake.check_cache_dir()
+    flow = config.to_dict()
+    rows, wall_before = [], 0.0
+    if prep.resumed:
+        stored_flow = prep.run.manifest.get("flow")
+        if not isinstance(stored_flow, dict) or not same_flow(stored_flow, flow):
+            raise runs.RunError(
+                f"--resume {prep.path}: the stored sweep's flow differs from the one "
+                "this version builds from its options; start a new run"
+            )
+        rows = _stored_rows(prep.run, config, points)
+        wall_before = float(prep.run.state.get("wall_s", 0.0))
+    extra = {
+        "flow": flow,
+        "n": s.n,
+        "eps_max": s.eps_max,
+        "t_start": s.t_start,
+        "t_settle": s.t_settle,
+        "t_average": s.t_average,
+    }
+    out = prep.path
+    table_path = out / TABLE
+    done = {point_key(r["eps1"], r["eps2"]) for r in rows}
+    todo = np.array([p for p in points if point_key(*p) not in done]).reshape(-1, 2)
+    run = prep.start(total=len(points), unit="points", extra=extra)
+    with run:
+        if prep.resumed and not len(todo):
+            print(
+                f"{out}: the sweep is finished ({len(points)} points); rewriting "
+                f"{SUMMARY}{'' if args.no_plot else ' and ' + FIGURE} from its table",
+                file=sys.stderr,
+            )
+        else:
+            print(
+                f"{config.name}: {len(points)} points, {len(rows)} done, "
+                f"{n_settle + n_average} steps each (dt {config.dt:g}), batches of "
+                f"{batch} -> {out}",
+                file=sys.stderr,
+            )
+        start = time.perf_counter()
+        if len(todo):
+            state0 = wake.developed_wake(
+                config, s.t_start, progress=not args.no_progress
+            )
+            runner = make_batch_runner(config, n_settle, n_average, args.chunk)
+            bar = tqdm(
+                total=len(todo) * (n_settle + n_average),
+                unit="step",
+                disable=args.no_progress,
+                desc="sweep",
+            )
+            for b0 in range(0, len(todo), batch):
+                eps = todo[b0 : b0 + batch]
+                pad = batch - len(eps)  # keep one compiled batch shape
+                padded = np.concatenate([eps, np.repeat(eps[-1:], pad, axis=0)])
+                rot = np.concatenate([np.zeros((batch, 1)), padded], axis=1)
+                k = len(eps)
+                stats = runner(state0, rot, lambda n, k=k: bar.update(n * k))
+                new = [
+                    {
+                        "eps1": float(e[0]),
+                        "eps2": float(e[1]),
+                        **{c: float(v[i]) for c, v in stats.items()},
+                    }
+                    for i, e in enumerate(eps)
+                ]
+                append_rows(table_path, new, columns(config))
+                rows.extend(new)
+                run.progress(
+                    len(rows),
+                    files=[TABLE],
+                    wall_s=wall_before + time.perf_counter() - start,
+                )
+            bar.close()
+        wall = time.perf_counter() - start
+        d_ratio = config.bodies[1].d / config.bodies[0].d
+        c_f = skin_friction_coefficient(config.re * d_ratio)
+        summary = summarise(rows, s.eps_max, d_ratio, c_f)
+        summary["wall_time_s_this_run"] = wall
+        summary["wall_time_s_total"] = wall_before + wall
+        summary["points_this_run"] = int(len(todo))
+        runs.atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2))
+        if not args.no_plot:
+            plot(rows, summary, out / FIGURE, config.name)
+        run.finish(done=len(rows), wall_s=wall_before + wall)
     b = summary["best"]
     if b["cd_all"] is not None:
         print(f"at the best point the bodies' summed Cd is {b['cd_all']:.4f}")
@@ -410,7 +610,32 @@ def main(argv=None) -> dict:
             f"eta max = {summary['eta_max']['eta']:.4f} at eps2 = -eps1 = "
             f"{summary['eta_max']['eps2']:g}"
         )
-    print(f"{len(todo)} points in {wall:.0f} s")
+    print(
+        f"{len(todo)} points in {wall:.0f} s; {out / SUMMARY}"
+        f"{'' if args.no_plot else ', ' + str(out / FIGURE)}"
+    )
+    return summary
+
+
+def main(argv=None) -> dict:
+    parser = build_parser()
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            COMMAND,
+            build=build_settings,
+            default_dir=default_dir,
+            free=FREE,
+            outputs=("json",),
+        )
+        if prep.resumed:  # the free options keep their stored values unless typed
+            typed = runs.typed_options(parser, prep.argv)
+            for dest in FREE:
+                if dest not in typed and dest in prep.run.options:
+                    setattr(prep.args, dest, prep.run.options[dest])
+        summary = run_sweep(prep)
+        runs.write_output_json(prep.args.json, summary)
     return summary
 
 

@@ -5,7 +5,7 @@
         --episodes 10 --run-dir runs/tank-case-I
     python -m experiments.tank_drag_reduction --tank URL --case II --seeds 5 ...
     python -m experiments.tank_drag_reduction --tank URL --task power ...
-    python -m experiments.tank_drag_reduction --resume runs/tank-case-I
+    python -m experiments.tank_drag_reduction --resume runs/tank-case-I [--tank URL]
 
 Fan et al. (arXiv 2003.03419), Sec. 4: one 40 s tow per episode (4 s still, then 360
 actions at 10 Hz), 1000 critic updates while the carriage returns. ``--case`` picks
@@ -13,59 +13,106 @@ the reward and the Kalman filter (I: -sgn(Cd) Cd^2 - 0.1 Cl^2, filtered; II: the
 unfiltered; III: -sgn(Cd) Cd^2, filtered); ``--task power`` learns eta with one action
 eps2 = -eps1 and N(0, 0.01^2) exploration, Cd0 measured by a tow at zero rotation
 unless ``--cd0`` gives it. The tank speaks protocol T (../shared/TANK_PROTOCOL.md);
-a non-loopback tank needs its token (``--token`` or JAXFLOW_TOKEN). Seeds run one
-after another (one tank); each is a run folder under RUN_DIR/seed-K, and RUN_DIR holds
-their metrics together, summary.json and the figures. ``--resume`` continues a run
-from its last checkpoints after a lost link or a kill.
+a non-loopback tank needs its token (``--token`` or JAXFLOW_TOKEN; never stored).
+
+The run folder (``--run-dir``, absent or empty; default runs/tank-case-I-<time> or
+runs/tank-power-<time>) gets its manifest, config.json, before the first tow. Seeds
+run one after another (one tank), each in RUN_DIR/seed-K; RUN_DIR holds their
+metrics together, summary.json and the figures. ``--resume DIR`` is the one way to
+continue a run (after a lost link, a kill): from its last checkpoints, against the
+same rig; ``--tank``, ``--token``, ``--timeout`` and ``--retries`` may be given anew
+beside it, any other option must equal the stored one. Resuming a finished run
+redraws its summary and figures and trains nothing (no tank needed). Exit status: 2
+for a refused input, 1 when the tank fails or the link is lost (the run can then be
+resumed).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import pathlib
 import sys
 
+from experiments import cli, runs
+from experiments.settings import SettingsError
+from jaxflow.envs.cylinders import CASES
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.tank_drag_reduction",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+COMMAND = "experiments.tank_drag_reduction"
+#: Options that may be given anew beside --resume: how to reach the tank.
+LINK_OPTIONS = ("tank", "token", "timeout", "retries")
+
+
+def add_tank_arguments(p, *, token: bool = True) -> None:
+    """``--tank``, ``--token``, ``--timeout``, ``--retries``: the link."""
+    g = p.add_argument_group("the tank (may change on --resume)")
+    g.add_argument(
+        "--tank",
+        default=None,
+        metavar="URL",
+        help="the tank's protocol T address, http://host:port/ (required for a new "
+        "run; on --resume, default the stored one)",
     )
-    p.add_argument("--tank", default=None, help="the tank's URL, http://host:port/")
-    p.add_argument("--token", default=None, help="shared token (or JAXFLOW_TOKEN)")
-    p.add_argument("--case", default="I", help="I (default), II or III")
-    p.add_argument("--task", default="drag", help="drag (default) or power")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seeds", type=int, default=1, help="seeds, one after another")
-    p.add_argument("--seed", type=int, default=0, help="base seed")
-    p.add_argument("--eval-every", type=int, default=None)
-    p.add_argument("--updates", type=int, default=1000)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--batch", type=int, default=512)
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument(
-        "--explore-std", type=float, default=None, help="0.1 (drag), 0.01 (power)"
+    if token:
+        g.add_argument(
+            "--token", default=None, help="shared token (default $JAXFLOW_TOKEN)"
+        )
+    g.add_argument(
+        "--timeout", type=float, default=10.0, help="seconds per tank call"
     )
-    p.add_argument(
-        "--cd0", type=float, default=None, help="eta's Cd0 (default: a still tow)"
+    g.add_argument(
+        "--retries",
+        type=int,
+        default=3,
+        help="aborted tows (watchdog, emergency stop) retried per seed",
     )
-    p.add_argument(
-        "--reference",
-        default="paper",
-        help="dashed lines of the figures: paper (Cd0 1.171, Cd* 0.72) or "
-        "surrogate (the emulator's static map, with its eta curve)",
+
+
+def add_learning_arguments(
+    p, *, episodes: int = 10, seeds: int = 1, explore: bool = True
+) -> None:
+    """The TD3 options shared by the tank commands."""
+    g = p.add_argument_group("learning")
+    g.add_argument("--episodes", type=cli.positive_int, default=episodes,
+                   help="tows per seed")
+    g.add_argument("--seeds", type=cli.positive_int, default=seeds,
+                   help="seeds, one after another (one tank)")
+    g.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    g.add_argument("--eval-every", type=cli.positive_int, default=None,
+                   metavar="K",
+                   help="a deterministic tow after every K-th episode and the last "
+                   "(default: none)")
+    g.add_argument("--updates", type=cli.positive_int, default=1000,
+                   help="critic updates per episode (while the carriage returns)")
+    g.add_argument("--lr", type=float, default=1e-4, help="learning rate")
+    g.add_argument("--batch", type=cli.positive_int, default=512, help="batch size")
+    g.add_argument("--hidden", type=cli.positive_int, nargs="+", default=[256, 256],
+                   metavar="WIDTH", help="hidden layer widths")
+    if explore:
+        g.add_argument(
+            "--explore-std", type=float, default=None,
+            help="exploration noise std (default 0.1; 0.01 for --task power)",
+        )
+
+
+def build_parser():
+    from experiments.tank_control import REFERENCES, TASKS
+
+    p = cli.make_parser("python -m experiments.tank_drag_reduction", __doc__)
+    add_tank_arguments(p)
+    g = p.add_argument_group("task")
+    g.add_argument("--case", choices=sorted(CASES), default="I",
+                   help="I: drag-lift reward, Kalman filter; II: drag-lift, no "
+                   "filter; III: drag reward, Kalman filter")
+    g.add_argument("--task", choices=TASKS, default="drag",
+                   help="drag, or power: eta with one action eps2 = -eps1")
+    g.add_argument("--cd0", type=float, default=None,
+                   help="eta's Cd0 (--task power; default: measured by a still tow)")
+    g.add_argument("--reference", choices=REFERENCES, default="paper",
+                   help="the figures' dashed lines: paper (Cd0 1.171, Cd* 0.72) or "
+                   "surrogate (the emulator's static map, with its eta curve)")
+    add_learning_arguments(p)
+    cli.add_run_arguments(
+        p, run_dir_default="runs/tank-case-<case>-<time>, runs/tank-power-<time>"
     )
-    p.add_argument(
-        "--retries", type=int, default=3, help="aborted tows retried per seed"
-    )
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds per call")
-    p.add_argument("--run-dir", type=pathlib.Path, default=None)
-    p.add_argument("--resume", type=pathlib.Path, default=None, metavar="RUN_DIR")
-    p.add_argument("--json", type=pathlib.Path, default=None)
-    p.add_argument("--no-progress", action="store_true")
     return p
 
 
@@ -73,7 +120,6 @@ def settings_from_args(args):
     from experiments.tank_control import TankSettings
 
     return TankSettings(
-        tank=args.tank,
         case=args.case,
         task=args.task,
         episodes=args.episodes,
@@ -87,51 +133,92 @@ def settings_from_args(args):
         explore_std=args.explore_std,
         cd0=args.cd0,
         reference=args.reference,
-        retries=args.retries,
-        timeout_s=args.timeout,
     )
 
 
+def link_from(prep, parser):
+    """The tank link: the stored one on resume, with what was typed now."""
+    from experiments.tank_control import TankLink
+
+    args = prep.args
+    typed = runs.typed_options(parser, prep.argv)
+    given = {"url": args.tank, "timeout_s": args.timeout, "retries": args.retries}
+    names = {"url": "tank", "timeout_s": "timeout", "retries": "retries"}
+    if prep.resumed:
+        stored = dict(prep.run.manifest.get("link") or {})
+        if prep.run.finished and "tank" not in typed:
+            return None  # a finished run needs no tank
+        stored.update({k: v for k, v in given.items() if names[k] in typed})
+        given = stored
+    if given.get("url") is None:
+        raise SettingsError("--tank URL is required (the protocol T server)")
+    return TankLink(**given)
+
+
+def scrub_token(prep) -> str | None:
+    """The token (typed or $JAXFLOW_TOKEN), removed from what the manifest stores."""
+    token = getattr(prep.args, "token", None) or os.environ.get("JAXFLOW_TOKEN")
+    if getattr(prep.args, "token", None) is not None:
+        prep.args.token = None
+    argv, skip = [], False
+    for a in prep.argv:
+        if skip:
+            skip = False
+            continue
+        if a == "--token":
+            skip = True
+            continue
+        if a.startswith("--token="):
+            continue
+        argv.append(a)
+    prep.argv = argv
+    return token or None
+
+
+def lost_link(parser, err, path) -> int:
+    """A tank failure during the run: the error and the command that continues."""
+    print(f"{parser.prog}: {err}", file=sys.stderr)
+    print(f"{parser.prog}: continue with: {parser.prog} --resume {path}",
+          file=sys.stderr)
+    return 1
+
+
 def main(argv=None) -> int:
-    from experiments.flow_control import SettingsError
-    from experiments.tank_control import run, settings_from_run
+    from experiments import tank_control
     from jaxflow.envs.tank import TankError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
-    token = args.token or os.environ.get("JAXFLOW_TOKEN")
-    try:
-        if args.resume is not None:
-            if args.run_dir is not None and args.run_dir != args.resume:
-                raise SettingsError("give --resume RUN_DIR or --run-dir, not both")
-            if not (args.resume / "config.json").is_file():
-                raise SettingsError(f"--resume {args.resume}: not a tank run folder")
-            settings = settings_from_run(args.resume)
-            if args.tank is not None and args.tank != settings.tank:
-                settings = settings.replace(tank=args.tank)  # the tank moved
-            run_dir, resume = args.resume, True
-        else:
-            if args.tank is None:
-                raise SettingsError("--tank URL is required (the protocol T server)")
-            settings = settings_from_args(args)
-            run_dir = args.run_dir or pathlib.Path("runs") / (
-                f"tank-{settings.task}"
-                + ("" if settings.task == "power" else f"-case-{settings.case}")
-            )
-            resume = False
-        results = run(
-            settings, run_dir, resume=resume, token=token,
-            progress=not args.no_progress,
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            COMMAND,
+            build=settings_from_args,
+            default_dir=lambda a, s: cli.default_run_dir(s.name),
+            free=LINK_OPTIONS,
+            outputs=("json",),
         )
-    except SettingsError as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
-    except (TankError, ConnectionError, OSError) as err:
-        print(f"{parser.prog}: {err}", file=sys.stderr)
-        return 1
-    if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=2))
+        token = scrub_token(prep)
+        link = link_from(prep, parser)
+        try:
+            results = tank_control.execute(
+                prep, link, token=token, progress=not prep.args.no_progress
+            )
+        except tank_control.TankUnreachable as err:
+            print(f"{parser.prog}: {err}", file=sys.stderr)
+            return 1
+        except (TankError, ConnectionError, OSError) as err:
+            return lost_link(parser, err, prep.path)
+        if results is None:  # stopped early (stop_after, tests)
+            print(f"stopped; continue with: {parser.prog} --resume {prep.path}")
+            return 0
+        runs.write_output_json(prep.args.json, results)
+    print_summary(results, prep.settings)
+    return 0
+
+
+def print_summary(results: dict, settings) -> None:
     ref = results.get("reference") or {}
-    print(f"run folder {results['run_dir']}")
     print(f"final late-window Cd per seed: {results['final_cd_late_per_seed']}")
     if ref:
         print(
@@ -141,7 +228,10 @@ def main(argv=None) -> int:
         )
     if "eta_late_mean" in results:
         print(f"eta, last episode per seed: {results['eta_late_mean'][-1]}")
-    return 0
+    print(f"run folder {results['run_dir']}")
+    if results.get("figures"):
+        print(f"figures: {', '.join(results['figures'])}")
+    print(f"summary: {results['summary_json']}")
 
 
 if __name__ == "__main__":

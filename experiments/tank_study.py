@@ -1,46 +1,120 @@
 """The paper's tank experiments in one go: cases I, II, III and the power task.
 
     python -m jaxflow.envs.tank_emulator --port 8101 --lockstep --speedup 10 \\
-        --reset-s 40 --noise-std 1.0 &
+        --reset-s 40 --sensor-noise 1.0 &
     python -m experiments.tank_study --tank http://127.0.0.1:8101/ --seeds 5 \\
-        --episodes 12 --out runs/tank-study
+        --episodes 12 --run-dir runs/tank-study
+    python -m experiments.tank_study --resume runs/tank-study [--tank URL]
 
 Fan et al. (arXiv 2003.03419), Sec. 4 and Figs. 3-4: in the tank, case I (reward
 -sgn(Cd) Cd^2 - 0.1 Cl^2 on Kalman-filtered forces) reached the best static drag Cd*
 in about 10 episodes, case II (no filter) did worse, case III (no lift term) was
-slower; the learned power-gain efficiency eta reached the best static one. Each task
-is a run folder of ``experiments.tank_drag_reduction`` under ``--out`` (resumed if
-it is there), one after another against the same tank; then one figure of the three
-cases' learning curves and a table (printed, and in ``study.json``): per task the
-late-window Cd (or eta) of the first and last episodes, mean +- std over seeds, and
-per seed the first episode reaching 95 % of the best static drag reduction.
+slower; the learned power-gain efficiency eta reached the best static one. The study
+folder (``--run-dir``, absent or empty; its manifest records which tasks are done)
+holds one run folder of ``experiments.tank_drag_reduction`` per task (case-I,
+case-II, case-III, power), trained one after another against the same tank; then one
+figure of the three cases' learning curves (cases.png) and a table (printed, and in
+study.json): per task the late-window Cd (or eta) of the first and last episodes,
+mean +- std over seeds, and per seed the first episode reaching 95 % of the best
+static drag reduction. ``--resume DIR`` continues the study: finished tasks are
+kept, an interrupted one is resumed from its checkpoints; ``--tank``, ``--token``,
+``--timeout`` and ``--retries`` may be given anew beside it. Exit status: 2 for a
+refused input, 1 when the tank fails or the link is lost.
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
-import os
 import pathlib
 import sys
 
 import numpy as np
 
+from experiments import cli, runs
+from experiments.settings import SettingsBase
+from jaxflow.envs.cylinders import CASES
+
+COMMAND = "experiments.tank_study"
+#: (case, task) in the order they run, and each one's folder in the study.
 TASKS = (("I", "drag"), ("II", "drag"), ("III", "drag"), ("I", "power"))
 
 
 def folder(out: pathlib.Path, case: str, task: str) -> pathlib.Path:
-    return out / ("power" if task == "power" else f"case-{case}")
+    return pathlib.Path(out) / ("power" if task == "power" else f"case-{case}")
 
 
-def table(out: pathlib.Path) -> list[dict]:
+@dataclasses.dataclass(frozen=True)
+class TankStudySettings(SettingsBase):
+    """The settings every task of the study shares (each task's own run folder
+    stores its full ``TankSettings``)."""
+
+    episodes: int = 12
+    seeds: int = 5
+    seed: int = 0
+    eval_every: int | None = None
+    updates: int = 1000
+    learning_rate: float = 1e-4
+    batch_size: int = 512
+    hidden: tuple[int, ...] = (256, 256)
+    reference: str = "surrogate"
+
+    def check(self) -> None:
+        self.task_settings("I", "drag")  # TankSettings checks every field
+
+    def task_settings(self, case: str, task: str):
+        from experiments.tank_control import TankSettings
+
+        return TankSettings(case=case, task=task, **dataclasses.asdict(self))
+
+
+def build_parser():
+    from experiments import tank_drag_reduction as single
+    from experiments.tank_control import REFERENCES
+
+    p = cli.make_parser("python -m experiments.tank_study", __doc__)
+    single.add_tank_arguments(p)
+    single.add_learning_arguments(p, episodes=12, seeds=5, explore=False)
+    p.add_argument(
+        "--reference",
+        choices=REFERENCES,
+        default="surrogate",
+        help="the figures' dashed lines: paper (Cd0 1.171, Cd* 0.72) or surrogate "
+        "(the emulator's static map)",
+    )
+    cli.add_run_arguments(p, run_dir_default="runs/tank-study-<time>")
+    return p
+
+
+def settings_from_args(args) -> TankStudySettings:
+    return TankStudySettings(
+        episodes=args.episodes,
+        seeds=args.seeds,
+        seed=args.seed,
+        eval_every=args.eval_every,
+        updates=args.updates,
+        learning_rate=args.lr,
+        batch_size=args.batch,
+        hidden=tuple(args.hidden),
+        reference=args.reference,
+    )
+
+
+def table(out: pathlib.Path, reader=None) -> list[dict]:
+    """The study's rows from its task folders (``reader(name, parse)`` reads a file
+    of the study, ``name`` relative to it; default: plain reads)."""
     from experiments.flow_control import read_metrics
 
+    def plain(name, parse):
+        return parse(pathlib.Path(out) / name)
+
+    read = reader or plain
     rows = []
     for case, task in TASKS:
-        run = folder(out, case, task)
-        summary = json.loads((run / "summary.json").read_text())
-        metrics = read_metrics(run / "metrics.csv")
+        sub = folder(pathlib.Path(""), case, task)
+        summary = read(str(sub / "summary.json"),
+                       lambda p: runs.read_json(p, "summary"))
+        metrics = read(str(sub / "metrics.csv"), read_metrics)
         n_ep = max(r["episode"] for r in metrics)
         n_seeds = max(r["seed"] for r in metrics) + 1
         key = "reward_late_mean" if task == "power" else "cd_late_mean"
@@ -69,68 +143,122 @@ def table(out: pathlib.Path) -> list[dict]:
     return rows
 
 
-def main(argv=None) -> int:
-    from experiments import tank_drag_reduction as single
-    from experiments.flow_control import SettingsError
-    from experiments.flow_control_plots import compare_runs
-    from experiments.tank_control import reference, run, settings_from_run
+def _task_files(k: int) -> list[str]:
+    """What a resume needs of the first ``k`` (finished) tasks."""
+    out = []
+    for case, task in TASKS[:k]:
+        sub = folder(pathlib.Path(""), case, task)
+        out += [str(sub / "summary.json"), str(sub / "metrics.csv")]
+    return out
 
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.tank_study",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+
+def run_tasks(prep, link, *, token=None, progress=True, stop_after=None):
+    """Every task not yet finished, one after another, against ``link``'s tank;
+    ``stop_after`` (tests) stops inside the first task it falls in (episodes over
+    that task's seeds). Returns the study's results, or None when stopped early."""
+    from experiments import tank_control
+
+    s, stored = prep.settings, prep.run
+    if stored is not None and stored.finished:
+        print(f"{prep.path}: the study is finished; writing its table and figure "
+              "from the stored results, training nothing", flush=True)
+        return report(stored, s)
+    run = prep.start(
+        total=len(TASKS),
+        unit="tasks",
+        extra={"tasks": [list(t) for t in TASKS], "link": link.to_dict()},
     )
-    p.add_argument("--tank", required=True)
-    p.add_argument("--token", default=None)
-    p.add_argument("--episodes", type=int, default=12)
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--updates", type=int, default=1000)
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--batch", type=int, default=512)
-    p.add_argument("--reference", default="surrogate")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/tank-study"))
-    p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args(argv)
-    token = args.token or os.environ.get("JAXFLOW_TOKEN")
-    base = single.build_parser().parse_args(
-        ["--tank", args.tank, "--episodes", str(args.episodes), "--seeds",
-         str(args.seeds), "--seed", str(args.seed), "--updates", str(args.updates),
-         "--batch", str(args.batch), "--reference", args.reference, "--hidden",
-         *map(str, args.hidden)]
-    )
-    try:
-        for case, task in TASKS:
-            ns = argparse.Namespace(**dict(vars(base), case=case, task=task))
-            settings = single.settings_from_args(ns)
-            run_dir = folder(args.out, case, task)
-            resume = (run_dir / "config.json").is_file()
-            if resume:
-                settings = settings_from_run(run_dir).replace(tank=args.tank)
-            print(f"{task} case {case}: {'resuming' if resume else 'starting'} "
-                  f"{run_dir}", flush=True)
-            run(settings, run_dir, resume=resume, token=token,
-                progress=not args.no_progress)
-    except SettingsError as err:
-        p.exit(2, f"{p.prog}: error: {err}\n")
-    rows = table(args.out)
-    facts = json.loads((folder(args.out, "I", "drag") / "config.json").read_text())
-    ref = reference(settings_from_run(folder(args.out, "I", "drag")), facts["tank"])
-    labels = {
-        "I": "case I: drag-lift reward, Kalman filter",
-        "II": "case II: drag-lift reward, no filter",
-        "III": "case III: drag reward, Kalman filter",
-    }
+    with run:
+        for k, (case, task) in enumerate(TASKS):
+            if run.done > k:
+                continue  # finished (its files were checked when the study opened)
+            sub = folder(run.path, case, task)
+            exists = (sub / runs.MANIFEST).is_file()
+            print(f"{task} case {case}: {'resuming' if exists else 'starting'} "
+                  f"{sub}", flush=True)
+            result = tank_control.run(
+                s.task_settings(case, task), sub, link=link, resume=exists,
+                token=token, progress=progress, stop_after=stop_after,
+            )
+            if result is None:
+                return None
+            run.progress(k + 1, files=_task_files(k + 1))
+        results = report(run, s)
+        run.finish()
+    return results
+
+
+def label(case: str) -> str:
+    """``case I: drag-lift reward, Kalman filter`` (from ``CASES``)."""
+    c = CASES[case]
+    filt = "Kalman filter" if c["filter"] == "kalman" else "no filter"
+    return f"case {case}: {c['reward']} reward, {filt}"
+
+
+def report(run: runs.Run, settings: TankStudySettings) -> dict:
+    """The table (study.json) and the cases' figure, from the task folders."""
+    from experiments.flow_control_plots import compare_runs
+    from experiments.tank_control import reference
+
+    rows = table(run.path, reader=lambda name, parse: run.require(name, reader=parse))
+    facts = run.require(
+        str(folder(pathlib.Path(""), "I", "drag") / runs.MANIFEST),
+        reader=lambda p: runs.read_json(p, "manifest"),
+    ).get("tank")
+    ref = reference(settings.task_settings("I", "drag"), facts)
+    cases = [case for case, task in TASKS if task == "drag"]
     fig = compare_runs(
-        [folder(args.out, c, "drag") for c in ("I", "II", "III")],
-        [labels[c] for c in ("I", "II", "III")],
+        [folder(run.path, c, "drag") for c in cases],
+        [label(c) for c in cases],
         ref,
-        args.out / "cases.png",
+        run.path / "cases.png",
         title=f"tank, {rows[0]['seeds']} seeds",
         cd_label="Cd (measured, t ≥ still + 5 s)",
     )
-    (args.out / "study.json").write_text(json.dumps({"rows": rows}, indent=2))
-    print(f"figure {fig}")
+    results = {"rows": rows, "figure": str(fig), "run_dir": str(run.path)}
+    runs.atomic_write_text(run.path / "study.json", json.dumps(results, indent=2))
+    return results
+
+
+def main(argv=None) -> int:
+    from experiments import tank_control
+    from experiments import tank_drag_reduction as single
+    from jaxflow.envs.tank import TankError
+
+    parser = build_parser()
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            COMMAND,
+            build=settings_from_args,
+            default_dir=lambda a, s: cli.default_run_dir("tank-study"),
+            free=single.LINK_OPTIONS,
+            outputs=("json",),
+        )
+        token = single.scrub_token(prep)
+        link = single.link_from(prep, parser)
+        try:
+            if not prep.resumed:
+                # Reach the tank and size the run before the study folder is made.
+                first = prep.settings.task_settings(*TASKS[0])
+                env = tank_control.connect(link, first, token=token)
+                tank_control.check_fits(first, env.n_actions)
+            results = run_tasks(prep, link, token=token,
+                                progress=not prep.args.no_progress)
+        except tank_control.TankUnreachable as err:
+            print(f"{parser.prog}: {err}", file=sys.stderr)
+            return 1
+        except (TankError, ConnectionError, OSError) as err:
+            return single.lost_link(parser, err, prep.path)
+        runs.write_output_json(prep.args.json, results)
+    print_table(results)
+    return 0
+
+
+def print_table(results: dict) -> None:
+    rows = results["rows"]
+    print(f"figure {results['figure']}")
     print("| task | quantity, episode 1 | last episode | first episode at 95 %, "
           "per seed | eps1, eps2 (last) |")
     print("|---|---|---|---|---|")
@@ -142,8 +270,9 @@ def main(argv=None) -> int:
         print(f"| {r['task']} | {q} {r['first_mean']:.3f} ± {r['first_std']:.3f} | "
               f"{r['last_mean']:.3f} ± {r['last_std']:.3f}{extra} | {first} | "
               f"{r['eps_last_mean'][0]:.2f}, {r['eps_last_mean'][1]:.2f} |")
-    return 0
+    print(f"study folder {results['run_dir']}; table {results['run_dir']}/study.json")
 
 
 if __name__ == "__main__":
     sys.exit(main())
+

@@ -1,7 +1,8 @@
 """Train the pure-JAX TD3 on a gymnax 1.0 environment, many seeds in one program.
 
     python -m experiments.td3_gymnax --env Pendulum-v1 --seeds 5 --protocol online \\
-        --episodes 50 --json runs/pendulum_online.json --out runs/pendulum_online
+        --episodes 50 --run-dir runs/td3_pendulum_online --json runs/pendulum.json
+    python -m experiments.td3_gymnax --resume runs/td3_pendulum_online
 
 An external check of ``agents/`` (issue 4): the agent of Fujimoto et al. (2018) on a
 standard task, under two protocols.
@@ -10,20 +11,28 @@ standard task, under two protocols.
   few warm-up episodes, then one critic update per environment step (actor and
   targets every second one), lr 3e-4, batch 256.
 * ``episodic``: the protocol of Fan et al. (arXiv 2003.03419, Sec. 2.2): act for a
-  whole episode with the current policy plus N(0, 0.1^2) noise, then 1000 critic
-  updates; lr 1e-4, batch 512; no update until the buffer holds one batch.
+  whole episode with the current policy plus N(0, 0.1^2) noise, then ``--updates``
+  (1000) critic updates; lr 1e-4, batch 512; no update until the buffer holds one
+  batch.
 
 All seeds run as one ``jit(vmap)`` program per episode, built by the generic trainer
 (``agents.trainer``) with its auto-reset adapter (gymnax resets by itself and reports
 the true successor in ``info["final_observation"]``); its host loop gates the first
-updates, evaluates the deterministic policy and writes an atomic checkpoint after every
-episode (``--out``), from which ``--resume`` continues bit for bit. Seed ``i`` uses
-``fold_in(key, i)``, so its run does not depend on how many seeds run beside it.
-Actions live in ``[-1, 1]^m`` and are mapped affinely onto the environment's box.
+updates and evaluates the deterministic policy. The run folder (the one run protocol,
+``experiments.runs``: ``--run-dir DIR`` a new, absent or empty folder) holds the
+manifest ``config.json``, the checkpoint of every episode, ``summary.json`` and
+``learning_curve.png``; ``--resume DIR`` continues the run bit for bit (options typed
+beside it must equal the stored ones; a finished run only has its figure and summary
+rewritten). Seed ``i`` uses ``fold_in(key, i)``, so its run does not depend on how
+many seeds run beside it. Actions live in ``[-1, 1]^m`` and are mapped affinely onto
+the environment's box (TD3 needs a box: ``--env`` offers the gymnax environments with
+one).
 
 The replay buffer holds every transition of the run by default (``--capacity``
 defaults to episodes x episode length), which for runs shorter than 10^6 steps is
-the same as Fan et al.'s 10^6 buffer: it never wraps.
+the same as Fan et al.'s 10^6 buffer: it never wraps. Before anything is computed a
+batch the run can never fill and a number of seeds whose buffers and networks would
+not fit in this machine's memory are refused with the numbers.
 """
 
 from __future__ import annotations
@@ -31,103 +40,213 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import pathlib
 import sys
 import time
 
-import jax
 import numpy as np
 
-from agents import checkpoint
-from agents.td3 import TD3Config, TD3Params, seed_keys
-from agents.trainer import TrainConfig, make_trainer, restore_state, train_loop
+from experiments import cli, runs
+from experiments.settings import SettingsBase, SettingsError, require
+from jaxflow import validate
 
+COMMAND = "experiments.td3_gymnax"
 PROTOCOLS = {
     # protocol: (learning rate, batch, updates per episode or None = one per step)
     "online": {"lr": 3e-4, "batch": 256, "warmup_episodes": 5, "updates": None},
     "episodic": {"lr": 1e-4, "batch": 512, "warmup_episodes": 0, "updates": 1000},
 }
+#: The gymnax 1.0 environments with a box action space (TD3 acts in a box; the
+#: others, CartPole, MinAtar, bsuite, ..., have discrete actions).
+ENVS = (
+    "Pendulum-v1",
+    "MountainCarContinuous-v0",
+    "PointRobot-misc",
+    "Reacher-misc",
+    "Swimmer-misc",
+)
+CHECKPOINT_FILES = ("checkpoint.msgpack",)
+
+
+@dataclasses.dataclass(frozen=True)
+class GymnaxSettings(SettingsBase):
+    """Every option of a run; None: the protocol's default (``PROTOCOLS``), the
+    environment's episode length (``max_steps``), every step of the run
+    (``capacity``, at most 10^6)."""
+
+    env: str = "Pendulum-v1"
+    protocol: str = "online"
+    seeds: int = 5
+    seed: int = 0
+    episodes: int = 50
+    lr: float | None = None
+    batch: int | None = None
+    hidden: tuple[int, ...] = (256, 256)
+    warmup_episodes: int | None = None
+    updates: int | None = None
+    gamma: float = 0.99
+    tau: float = 0.005
+    explore_std: float = 0.1
+    target_noise: float = 0.2
+    noise_clip: float = 0.5
+    capacity: int | None = None
+    eval_every: int = 5
+    eval_episodes: int = 10
+    max_steps: int | None = None
+
+    def check(self) -> None:
+        validate.choice("env", self.env, ENVS, error=SettingsError)
+        validate.choice("protocol", self.protocol, tuple(PROTOCOLS),
+                        error=SettingsError)
+        for name in ("seeds", "episodes", "eval_every", "eval_episodes"):
+            validate.integer(name, getattr(self, name), minimum=1, error=SettingsError)
+        for name in ("batch", "updates", "capacity", "max_steps"):
+            if getattr(self, name) is not None:
+                validate.integer(name, getattr(self, name), minimum=1,
+                                 error=SettingsError)
+        validate.integer("seed", self.seed, minimum=0, error=SettingsError)
+        if self.warmup_episodes is not None:
+            validate.integer("warmup_episodes", self.warmup_episodes, minimum=0,
+                             error=SettingsError)
+        if not self.hidden or any(w < 1 for w in self.hidden):
+            raise SettingsError(
+                f"hidden must be one or more layer sizes >= 1, got {list(self.hidden)}")
+        if self.lr is not None:
+            validate.number("lr", self.lr, low=0, low_open=True, error=SettingsError)
+        validate.number("gamma", self.gamma, low=0, high=1, error=SettingsError)
+        validate.number("tau", self.tau, low=0, low_open=True, high=1,
+                        error=SettingsError)
+        for name in ("explore_std", "target_noise", "noise_clip"):
+            validate.number(name, getattr(self, name), low=0, error=SettingsError)
+        if self.protocol == "online" and self.updates is not None:
+            raise SettingsError(
+                "updates is an option of the episodic protocol (online: one update "
+                f"per environment step), got {self.updates}")
+
+    def resolved(self, horizon: int) -> dict:
+        """The protocol's defaults filled in for episodes of ``horizon`` steps, and
+        the run's own checks: a batch the buffer can never hold is refused."""
+        proto = PROTOCOLS[self.protocol]
+        s = {
+            "env": self.env,
+            "protocol": self.protocol,
+            "seeds": self.seeds,
+            "seed": self.seed,
+            "episodes": self.episodes,
+            "lr": proto["lr"] if self.lr is None else self.lr,
+            "batch": proto["batch"] if self.batch is None else self.batch,
+            "warmup_episodes": (proto["warmup_episodes"] if self.warmup_episodes
+                                is None else self.warmup_episodes),
+            "updates": proto["updates"] if self.updates is None else self.updates,
+            "hidden": list(self.hidden),
+            "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes,
+            "horizon": int(horizon),
+        }
+        transitions = self.episodes * s["horizon"]
+        if s["batch"] > transitions:
+            raise SettingsError(
+                f"batch {s['batch']} is more than the {transitions} transitions the "
+                f"run ever stores per seed ({self.episodes} episodes x {s['horizon']} "
+                "steps): no update would ever run; lower --batch or run more episodes")
+        capacity = self.capacity or min(10**6, transitions)
+        if s["batch"] > capacity:
+            raise SettingsError(
+                f"batch {s['batch']} is more than the replay buffer's capacity "
+                f"{capacity}: it can never hold one batch")
+        s["capacity"] = capacity
+        return s
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _number(low: float, *, low_open: bool, high: float | None = None):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected a number, got {text!r}") from None
+        ok = math.isfinite(value) and (value > low if low_open else value >= low)
+        if high is not None:
+            ok = ok and value <= high
+        if not ok:
+            rng = f"> {low:g}" if low_open else f">= {low:g}"
+            if high is not None:
+                rng += f" and <= {high:g}"
+            raise argparse.ArgumentTypeError(
+                f"must be a finite number {rng}, got {text}")
+        return value
+
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m experiments.td3_gymnax",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--env", default="Pendulum-v1", help="gymnax environment id")
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0, help="base key; seed i: fold_in")
-    p.add_argument("--protocol", choices=sorted(PROTOCOLS), default="online")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--lr", type=float, help="default: 3e-4 online, 1e-4 episodic")
-    p.add_argument("--batch", type=int, help="default: 256 online, 512 episodic")
-    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
-    p.add_argument("--warmup-episodes", type=int, help="random-action episodes")
-    p.add_argument("--updates", type=int, help="episodic: updates per episode")
-    p.add_argument("--gamma", type=float, default=0.99)
-    p.add_argument("--tau", type=float, default=0.005)
-    p.add_argument("--explore-std", type=float, default=0.1)
-    p.add_argument("--target-noise", type=float, default=0.2)
-    p.add_argument("--noise-clip", type=float, default=0.5)
-    p.add_argument("--capacity", type=int, help="default: every step of the run")
-    p.add_argument("--eval-every", type=int, default=5, help="episodes between evals")
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--max-steps", type=int, help="override the episode length")
-    p.add_argument("--json", type=pathlib.Path, help="write the results here")
-    p.add_argument("--out", type=pathlib.Path, help="run folder (checkpoint, plot)")
-    p.add_argument("--resume", action="store_true", help="continue from --out")
-    p.add_argument(
-        "--stop-after", type=int, help="stop after this many episodes (then resume)"
-    )
-    p.add_argument("--no-progress", action="store_true")
+    p = cli.make_parser("python -m experiments.td3_gymnax", __doc__)
+    count = cli.positive_int
+    g = p.add_argument_group("task")
+    g.add_argument("--env", choices=ENVS, default="Pendulum-v1",
+                   help="gymnax environment (those with a box action space)")
+    g.add_argument("--max-steps", type=count, default=None,
+                   help="override the episode length (default: the environment's)")
+    g = p.add_argument_group("learning")
+    g.add_argument("--protocol", choices=sorted(PROTOCOLS), default="online",
+                   help="online: an update per step; episodic: Fan et al.'s")
+    g.add_argument("--seeds", type=count, default=5, help="seeds trained at once")
+    g.add_argument("--seed", type=_nonneg_int, default=0,
+                   help="base key; seed i: fold_in (default 0)")
+    g.add_argument("--episodes", type=count, default=50, help="training episodes")
+    g.add_argument("--lr", type=_number(0, low_open=True), default=None,
+                   help="learning rate (default: 3e-4 online, 1e-4 episodic)")
+    g.add_argument("--batch", type=count, default=None,
+                   help="batch per update (default: 256 online, 512 episodic)")
+    g.add_argument("--hidden", type=cli.positive_int, nargs="+", default=[256, 256],
+                   metavar="WIDTH", help="hidden layer widths")
+    g.add_argument("--warmup-episodes", type=_nonneg_int, default=None,
+                   help="random-action episodes first (default: 5 online, 0 "
+                   "episodic)")
+    g.add_argument("--updates", type=count, default=None,
+                   help="episodic: critic updates per episode (default 1000)")
+    g.add_argument("--gamma", type=_number(0, low_open=False, high=1), default=0.99,
+                   help="discount factor")
+    g.add_argument("--tau", type=_number(0, low_open=True, high=1), default=0.005,
+                   help="target network step")
+    g.add_argument("--explore-std", type=_number(0, low_open=False), default=0.1,
+                   help="std of the exploration noise")
+    g.add_argument("--target-noise", type=_number(0, low_open=False), default=0.2,
+                   help="std of the target policy's smoothing noise")
+    g.add_argument("--noise-clip", type=_number(0, low_open=False), default=0.5,
+                   help="clip of the smoothing noise")
+    g.add_argument("--capacity", type=count, default=None,
+                   help="replay buffer size (default: every step of the run, <= 1e6)")
+    g.add_argument("--eval-every", type=count, default=5, help="episodes between evals")
+    g.add_argument("--eval-episodes", type=count, default=10,
+                   help="episodes per deterministic evaluation")
+    cli.add_run_arguments(p, run_dir_default="runs/td3-<env>-<protocol>-<time>")
+    p.add_argument("--stop-after", type=count, default=None,
+                   help="stop after this many episodes (then --resume DIR)")
     return p
 
 
-def settings_from_args(args: argparse.Namespace, env, env_params):
-    """Fill the protocol defaults; return (TD3Config, TD3Params, settings dict)."""
-    proto = PROTOCOLS[args.protocol]
-    s = {
-        "env": args.env,
-        "protocol": args.protocol,
-        "seeds": args.seeds,
-        "seed": args.seed,
-        "episodes": args.episodes,
-        "lr": args.lr if args.lr is not None else proto["lr"],
-        "batch": args.batch if args.batch is not None else proto["batch"],
-        "warmup_episodes": (
-            args.warmup_episodes
-            if args.warmup_episodes is not None
-            else proto["warmup_episodes"]
-        ),
-        "updates": args.updates if args.updates is not None else proto["updates"],
-        "hidden": list(args.hidden),
-        "eval_every": args.eval_every,
-        "eval_episodes": args.eval_episodes,
-        "horizon": int(env_params.max_steps_in_episode),
-    }
-    if args.protocol == "online":
-        s["updates"] = None
-    capacity = args.capacity or min(10**6, args.episodes * s["horizon"])
-    s["capacity"] = max(capacity, s["batch"])
-    config = TD3Config(
-        obs_dim=int(np.prod(env.observation_space(env_params).shape)),
-        action_dim=int(np.prod(env.action_space(env_params).shape)),
-        hidden=tuple(args.hidden),
-        batch_size=s["batch"],
-        capacity=s["capacity"],
-    )
-    hp = TD3Params(
-        learning_rate=s["lr"],
-        gamma=args.gamma,
-        tau=args.tau,
-        target_noise=args.target_noise,
-        noise_clip=args.noise_clip,
-        explore_std=args.explore_std,
-    )
-    s["td3_config"] = dataclasses.asdict(config)
-    s["td3_params"] = {f.name: getattr(hp, f.name) for f in dataclasses.fields(hp)}
-    return config, hp, s
+def build_settings(args: argparse.Namespace) -> GymnaxSettings:
+    return GymnaxSettings(
+        env=args.env, protocol=args.protocol, seeds=args.seeds, seed=args.seed,
+        episodes=args.episodes, lr=args.lr, batch=args.batch,
+        hidden=tuple(args.hidden), warmup_episodes=args.warmup_episodes,
+        updates=args.updates, gamma=args.gamma, tau=args.tau,
+        explore_std=args.explore_std, target_noise=args.target_noise,
+        noise_clip=args.noise_clip, capacity=args.capacity,
+        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+        max_steps=args.max_steps)
 
 
 def make_env(name: str, max_steps: int | None = None):
@@ -139,13 +258,75 @@ def make_env(name: str, max_steps: int | None = None):
     return env, env_params
 
 
-def _history_template(n_episodes: int, n_seeds: int) -> dict:
-    nan = np.full((n_episodes, n_seeds), np.nan, np.float32)
-    return {"train_return": nan.copy(), "eval_return": nan.copy()}
+def configs(env, env_params, s: dict):
+    """``TD3Config`` and ``TD3Params`` of the resolved settings ``s`` (which get
+    their dicts, ``td3_config`` and ``td3_params``)."""
+    from agents.td3 import TD3Config, TD3Params
+
+    config = TD3Config(
+        obs_dim=int(np.prod(env.observation_space(env_params).shape)),
+        action_dim=int(np.prod(env.action_space(env_params).shape)),
+        hidden=tuple(s["hidden"]),
+        batch_size=s["batch"],
+        capacity=s["capacity"],
+    )
+    hp = TD3Params(
+        learning_rate=s["lr"],
+        gamma=s["gamma"],
+        tau=s["tau"],
+        target_noise=s["target_noise"],
+        noise_clip=s["noise_clip"],
+        explore_std=s["explore_std"],
+    )
+    s["td3_config"] = dataclasses.asdict(config)
+    s["td3_params"] = {f.name: getattr(hp, f.name) for f in dataclasses.fields(hp)}
+    return config, hp
 
 
-def make_gymnax_trainer(env, env_params, config: TD3Config, settings: dict):
+def prepare_run(settings: GymnaxSettings):
+    """The environment and the resolved settings (protocol defaults, horizon,
+    capacity, the TD3 configs); a batch the run can never fill is refused and the
+    memory of every seed's buffer and networks checked, before anything is
+    computed."""
+    env, env_params = make_env(settings.env, settings.max_steps)
+    s = settings.resolved(int(env_params.max_steps_in_episode))
+    s.update(gamma=settings.gamma, tau=settings.tau,
+             target_noise=settings.target_noise, noise_clip=settings.noise_clip,
+             explore_std=settings.explore_std)
+    config, hp = configs(env, env_params, s)
+    check_memory(config, s)
+    return env, env_params, config, hp, s
+
+
+def _mlp(sizes) -> int:
+    return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+
+
+def memory_per_seed(config, batch: int) -> dict:
+    """Bytes per seed: the replay buffer (float32 obs, action, reward, next obs and
+    two flags per slot), the networks (actor and twin critic, each with its target
+    and Adam's two moments) and one update's activations (forward and back)."""
+    obs, act, hidden = config.obs_dim, config.action_dim, list(config.hidden)
+    buffer = config.capacity * (4 * (2 * obs + act + 1) + 2)
+    weights = _mlp([obs, *hidden, act]) + 2 * _mlp([obs + act, *hidden, 1])
+    networks = 4 * 4 * weights
+    update = 4 * 2 * batch * 3 * (obs + act + sum(hidden) + 1)
+    return {"buffer": buffer, "networks": networks, "update": update}
+
+
+def check_memory(config, s: dict) -> None:
+    parts = memory_per_seed(config, s["batch"])
+    mib = {k: v / 2**20 for k, v in parts.items()}
+    runs.check_memory(
+        s["seeds"] * sum(parts.values()),
+        f"{s['seeds']} seeds x (replay buffer {mib['buffer']:.2f} MiB + networks "
+        f"{mib['networks']:.2f} MiB + an update's batch {mib['update']:.2f} MiB)")
+
+
+def make_gymnax_trainer(env, env_params, config, settings: dict):
     """The generic trainer with the auto-reset adapter, for this protocol."""
+    from agents.trainer import TrainConfig, make_trainer
+
     train_config = TrainConfig(
         horizon=settings["horizon"],
         n_seeds=settings["seeds"],
@@ -157,43 +338,105 @@ def make_gymnax_trainer(env, env_params, config: TD3Config, settings: dict):
     return make_trainer(env, env_params, config, train_config)
 
 
-def run(args: argparse.Namespace) -> dict:
-    """Train, evaluate, write the plot/JSON/checkpoints; return the results dict."""
-    env, env_params = make_env(args.env, args.max_steps)
-    config, hp, settings = settings_from_args(args, env, env_params)
-    trainer = make_gymnax_trainer(env, env_params, config, settings)
-    n_ep = args.episodes
-    base = jax.random.PRNGKey(args.seed)
+def _history_template(n_episodes: int, n_seeds: int) -> dict:
+    nan = np.full((n_episodes, n_seeds), np.nan, np.float32)
+    return {"train_return": nan.copy(), "eval_return": nan.copy()}
+
+
+def run(settings: GymnaxSettings, run_dir, *, resume: bool = False,
+        stop_after: int | None = None, progress: bool = True) -> dict:
+    """Train into ``run_dir`` as ``settings`` say (Python API of the command); with
+    ``resume`` the folder's run continues from its checkpoint. Returns the results
+    dict."""
+    require(settings, GymnaxSettings, "run(): settings")
+    if run_dir is None or isinstance(run_dir, bool) or not isinstance(
+        run_dir, str | pathlib.PurePath
+    ):
+        raise SettingsError(
+            f"run(): run_dir must be a folder path (str or pathlib.Path), got "
+            f"{type(run_dir).__name__}")
+    if stop_after is not None:
+        validate.integer("stop_after", stop_after, minimum=1, error=SettingsError)
+    prepared = prepare_run(settings)
+    if resume:
+        stored = runs.open_resume(run_dir, COMMAND)
+        runs.check_settings_match(stored, settings.to_dict())
+        check_stored(stored)
+        finished = stored.finished
+        stored.manifest["resolved"] = runs._json_value(prepared[-1])
+        runs.mark_resumed(stored)
+        the_run = stored
+    else:
+        options = {**vars(build_parser().parse_args([])), **settings.to_dict()}
+        the_run = runs.create(run_dir, COMMAND, settings=settings.to_dict(),
+                              options=options, total=settings.episodes,
+                              extra={"resolved": prepared[-1]})
+        finished = False
+    with the_run:
+        return train(the_run, settings, prepared, finished=finished,
+                     stop_after=stop_after, progress=progress)
+
+
+def check_stored(stored: runs.Run) -> None:
+    """What a resume reads, read before anything is computed."""
+    from flax import serialization
+
+    if stored.finished:
+        stored.require("summary.json", reader=runs.read_json)
+    elif stored.done > 0:
+        stored.require("checkpoint.msgpack",
+                       reader=lambda p: serialization.msgpack_restore(p.read_bytes()))
+
+
+def train(run_: runs.Run, settings: GymnaxSettings, prepared, *, finished: bool,
+          stop_after: int | None = None, progress: bool = True) -> dict:
+    """The computing in an opened run folder: train (from the checkpoint once
+    ``run_.done > 0``), evaluate, write the summary and the learning curve."""
+    env, env_params, config, hp, s = prepared
+    run_dir = run_.path
+    if finished:
+        results = run_.require("summary.json", reader=runs.read_json)
+        print(f"{run_dir}: the run is finished ({s['episodes']} episodes); its "
+              "figure is redrawn from its summary", flush=True)
+        results["plot"] = str(plot_curves(results, run_dir / "learning_curve.png"))
+        run_.finish()
+        return results
+
+    import jax
+
+    from agents import checkpoint
+    from agents.td3 import seed_keys
+    from agents.trainer import restore_state, train_loop
+
+    trainer = make_gymnax_trainer(env, env_params, config, s)
+    n_ep = s["episodes"]
+    base = jax.random.PRNGKey(s["seed"])
     train_key, eval_key = jax.random.fold_in(base, 0), jax.random.fold_in(base, 1)
-
     state = {
-        "carry": trainer.init(seed_keys(train_key, args.seeds)),
+        "carry": trainer.init(seed_keys(train_key, s["seeds"])),
         "episode": 0,
-        "history": _history_template(n_ep, args.seeds),
+        "history": _history_template(n_ep, s["seeds"]),
     }
-    if args.resume:
-        if args.out is None or not checkpoint.exists(args.out):
-            raise SystemExit(f"--resume: no checkpoint in {args.out}")
-        saved = checkpoint.read_metadata(args.out).get("settings", {})
-        same = ("env", "protocol", "seeds", "seed", "episodes", "td3_config")
-        for k in (*same, "td3_params"):
-            if json.loads(json.dumps(saved.get(k))) != json.loads(
-                json.dumps(settings[k])
-            ):
-                raise SystemExit(f"--resume: setting {k!r} differs from the run's")
-        state = restore_state(args.out, state)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "settings.json").write_text(json.dumps(settings, indent=2))
-
-    progress = _progress(n_ep, state["episode"], args.no_progress)
+    if run_.done > 0:
+        template = state
+        state = run_.require("checkpoint.msgpack",
+                             reader=lambda p: restore_state(p.parent, template))
+        if state["episode"] < run_.done:
+            raise runs.RunError(
+                f"--resume {run_dir}: the manifest records {run_.done} episodes done "
+                f"but the checkpoint holds {state['episode']}; restore it or start a "
+                "new run")
+    bar = _progress(n_ep, state["episode"], not progress)
+    metadata = {"settings": settings.to_dict()}
 
     def on_episode(state, result):
         e, history = result.episode - 1, state["history"]
         history["train_return"][e] = result.logs["reward"].sum(axis=1)
         if result.evaluation is not None:
             history["eval_return"][e] = result.evaluation["return"]
-        progress(history, e)
+        checkpoint.save(run_dir, state, metadata=dict(metadata, episode=e + 1))
+        run_.progress(e + 1, files=CHECKPOINT_FILES)
+        bar(history, e)
 
     t0 = time.perf_counter()
     state = train_loop(
@@ -201,29 +444,33 @@ def run(args: argparse.Namespace) -> dict:
         hp,
         state,
         n_episodes=n_ep,
-        eval_every=args.eval_every,
+        eval_every=s["eval_every"],
         eval_key=eval_key,
-        run_dir=args.out,
-        metadata={"settings": settings},
         on_episode=on_episode,
-        stop_after=args.stop_after,
+        stop_after=stop_after,
     )
     wall = time.perf_counter() - t0
-
     # The last evaluation so far (the final one unless stopped early).
     evals = state["history"]["eval_return"][: state["episode"]]
     done = ~np.isnan(evals).any(axis=1)
-    final = evals[done][-1] if done.any() else np.full(args.seeds, np.nan)
-    results = _summarise(settings, state["history"], final, wall)
-    if args.out is not None:
-        results["plot"] = str(plot_curves(results, args.out / "learning_curve.png"))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
+    final = evals[done][-1] if done.any() else np.full(s["seeds"], np.nan)
+    results = _summarise(s, state["history"], final, wall)
+    results["episodes_done"] = int(state["episode"])
+    results["run_dir"] = str(run_dir)
+    if state["episode"] < n_ep:  # stopped early: the run goes on with --resume
+        print(f"stopped after episode {state['episode']} of {n_ep}; continue with "
+              f"--resume {run_dir}", flush=True)
+        return results
+    results["plot"] = str(plot_curves(results, run_dir / "learning_curve.png"))
+    runs.atomic_write_text(run_dir / "summary.json",
+                           json.dumps(runs._json_value(results), indent=2))
+    run_.finish()
     return results
 
 
 def _summarise(settings, history, final, wall) -> dict:
+    import jax
+
     eval_rows = [
         (e + 1, row.tolist())
         for e, row in enumerate(history["eval_return"])
@@ -273,8 +520,8 @@ def plot_curves(results: dict, path: pathlib.Path) -> pathlib.Path:
 
     s = results["settings"]
     episodes = np.asarray(results["eval_episodes"])
-    evals = np.asarray(results["eval_return"])
-    train = np.asarray(results["train_return"])
+    evals = np.asarray(results["eval_return"], dtype=float)
+    train = np.asarray(results["train_return"], dtype=float)
     fig, ax = plt.subplots(figsize=(7, 4.2))
     ax.plot(
         np.arange(1, len(train) + 1),
@@ -308,42 +555,30 @@ def plot_curves(results: dict, path: pathlib.Path) -> pathlib.Path:
     return path
 
 
-def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """One clear line and exit status 2 for out-of-range options, before any work."""
-    at_least = {
-        "seeds": 1, "episodes": 1, "eval_every": 1, "eval_episodes": 1,
-        "max_steps": 1, "updates": 1, "batch": 1, "capacity": 1,
-        "warmup_episodes": 0, "stop_after": 1,
-    }  # fmt: skip
-    for name, low in at_least.items():
-        value = getattr(args, name)
-        if value is not None and value < low:
-            parser.error(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
-    if any(w < 1 for w in args.hidden):
-        parser.error(f"--hidden sizes must be >= 1, got {args.hidden}")
-    positive = ("lr", "tau")
-    for name in positive:
-        value = getattr(args, name)
-        if value is not None and not (np.isfinite(value) and value > 0):
-            parser.error(f"--{name} must be a finite number > 0, got {value}")
-    if not (0 <= args.gamma <= 1):
-        parser.error(f"--gamma must be in [0, 1], got {args.gamma}")
-    for name in ("explore_std", "target_noise", "noise_clip"):
-        value = getattr(args, name)
-        if not (np.isfinite(value) and value >= 0):
-            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {value}")
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    check_args(parser, args)
-    results = run(args)
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser, argv, COMMAND, build=build_settings, free=("stop_after",),
+            default_dir=lambda a, s: cli.default_run_dir(
+                f"td3-{s.env}-{s.protocol}"))
+        settings, args = prep.settings, prep.args
+        prepared = prepare_run(settings)
+        finished = bool(prep.resumed and prep.run.finished)
+        if prep.resumed:
+            check_stored(prep.run)
+        the_run = prep.start(total=settings.episodes, unit="episodes",
+                             extra={"resolved": prepared[-1]})
+        with the_run:
+            results = train(the_run, settings, prepared, finished=finished,
+                            stop_after=args.stop_after, progress=not args.no_progress)
+        runs.write_output_json(args.json, results)
     per_seed = ", ".join(f"{x:.1f}" for x in results["final_eval_per_seed"])
     print(
-        f"{args.env} {args.protocol}: final deterministic eval "
+        f"{settings.env} {settings.protocol}: final deterministic eval "
         f"mean {results['final_eval_mean']:.1f} ± {results['final_eval_std']:.1f} "
-        f"(min {results['final_eval_min']:.1f}); per seed [{per_seed}]"
+        f"(min {results['final_eval_min']:.1f}); per seed [{per_seed}]; run folder "
+        f"{the_run.path}"
     )
     return 0
 

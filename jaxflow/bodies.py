@@ -110,7 +110,24 @@ def check_layout(bodies, length, height, width):
 
 
 class BandOverlapWarning(UserWarning):
-    """Two bodies' smoothing bands overlap: the split of their forces is not checked."""
+    """Two bodies' smoothing bands overlap: the split of their forces is not checked.
+
+    Its message is :func:`band_overlap_note`'s one line; ``brinkman.make_penalisation``
+    emits it once per process for each distinct note."""
+
+
+def band_overlap_note(bodies, width, h) -> str | None:
+    """The one-line note of :class:`BandOverlapWarning` for ``bodies`` with smoothing
+    half-width ``width`` (D) on cells of ``h`` (D), or None when no bands overlap: the
+    pairs, their gaps in cells and what follows (``overlapping_bands``)."""
+    pairs = overlapping_bands(bodies, width)
+    if not pairs:
+        return None
+    names = ", ".join(f"{a}/{b} (gap {g / h:.2f} cells)" for a, b, g in pairs)
+    return (
+        f"smoothing bands overlap: {names}; forces split by mask share; see "
+        "VALIDATION.md"
+    )
 
 
 def overlapping_bands(bodies, width):

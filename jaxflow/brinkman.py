@@ -31,8 +31,8 @@ import numpy as np
 from jaxflow.bodies import (
     IMMERSIONS,
     BandOverlapWarning,
+    band_overlap_note,
     first_moment,
-    overlapping_bands,
     rotation_direction,
     smooth_step,
     smooth_step_slope,
@@ -70,6 +70,34 @@ class Penalisation(NamedTuple):
     ddn_dir_v: jnp.ndarray | None = None
 
 
+#: Notes of :class:`BandOverlapWarning` already shown in this process.
+_WARNED: set[str] = set()
+
+
+def _warning_action(message: str) -> str:
+    """What the warning filters do with a BandOverlapWarning of ``message`` (module and
+    line restrictions of a filter are not applied)."""
+    for action, msg, category, _module, _line in warnings.filters:
+        if (msg is None or msg.match(message)) and issubclass(
+            BandOverlapWarning, category
+        ):
+            return action
+    return warnings.defaultaction
+
+
+def _warn_once(note: str) -> None:
+    """Warn ``note`` once per process: every solver of the same layout (the wake, the
+    environment, the static points) shares it. Filters that ask for every occurrence
+    (``always``, ``error``: ``pytest.warns``) still get each one."""
+    action = _warning_action(note)
+    if note in _WARNED and action not in ("always", "error"):
+        return
+    if action != "ignore":
+        _WARNED.add(note)
+    # stacklevel: the caller of make_penalisation (the solver's factory)
+    warnings.warn(note, BandOverlapWarning, stacklevel=3)
+
+
 def _box(lo_x, hi_x, lo_y, hi_y, h, nx, ny):
     # One row short of each edge, so the first-moment term's centred differences have
     # a neighbour on every side (the bands end a cell or more inside the domain:
@@ -97,18 +125,9 @@ def make_penalisation(
         raise ValueError("immersion 'bdim' needs eta = None (the blending limit)")
     if not bodies:
         return None
-    pairs = overlapping_bands(bodies, width)
-    if pairs:
-        names = ", ".join(f"{a}/{b} (gap {g / grid.h:.2f} cells)" for a, b, g in pairs)
-        warnings.warn(
-            f"the smoothing bands of {names} overlap (half-width {width / grid.h:g} "
-            "cell): their summed force closes the momentum balance, but its split "
-            "between them is booked by mask share and depends on the band; refine the "
-            "grid or narrow the band (FlowConfig.mask_width) before trusting per-body "
-            "forces (VALIDATION.md, issue 9)",
-            BandOverlapWarning,
-            stacklevel=2,
-        )
+    note = band_overlap_note(bodies, width, grid.h)
+    if note is not None:
+        _warn_once(note)
     lo_x = min(b.x - b.r for b in bodies) - width
     hi_x = max(b.x + b.r for b in bodies) + width
     lo_y = min(b.y - b.r for b in bodies) - width

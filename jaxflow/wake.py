@@ -108,12 +108,14 @@ def run_from_rest(
     progress: bool = True,
     state=None,
     record=None,
+    desc: str | None = None,
 ):
     """Integrate from ``state`` (default: rest) to ``t_end`` at a fixed rotation.
 
-    Runs jitted chunks of ``chunk`` steps with a progress bar; raises ``SolverBlowUp``
-    naming the step and time if the flow goes non-finite. ``record(forces)`` is called
-    with each chunk's forces (host arrays). Returns the final state.
+    Runs jitted chunks of ``chunk`` steps with a progress bar (labelled ``desc``,
+    default the flow's name and Re); raises ``SolverBlowUp`` naming the step and time
+    if the flow goes non-finite. ``record(forces)`` is called with each chunk's forces
+    (host arrays). Returns the final state.
     """
     from tqdm.auto import tqdm
 
@@ -129,7 +131,7 @@ def run_from_rest(
         initial=n_done,
         disable=not progress,
         unit="step",
-        desc=f"{config.name} Re={config.re:g}",
+        desc=desc or f"{config.name} Re={config.re:g}",
         leave=False,
     )
     try:
@@ -229,8 +231,12 @@ def developed_wake(
     progress: bool = True,
     directory=None,
     with_history: bool = False,
+    desc: str | None = None,
 ):
     """The uncontrolled flow at ``t_end``: from the cache, or computed and cached.
+
+    ``desc`` labels the progress bar of the computation (default: the flow's name
+    and Re).
 
     With ``with_history`` returns ``(state, forces)``, the forces of the last
     ``HISTORY`` steps before ``t_end`` (arrays ``(HISTORY, n_bodies, 2)``).
@@ -274,7 +280,9 @@ def developed_wake(
             while kept and n - kept[0].total.shape[0] >= HISTORY:
                 n -= kept.pop(0).total.shape[0]
 
-        state = run_from_rest(config, t_end, progress=progress, record=record)
+        state = run_from_rest(
+            config, t_end, progress=progress, record=record, desc=desc
+        )
         history = Forces(
             *(np.concatenate(parts)[-HISTORY:] for parts in zip(*kept, strict=True))
         )

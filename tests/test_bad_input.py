@@ -187,8 +187,9 @@ def test_settings_refuse_bad_numbers(field, value):
 
 
 @FAST
-@given(seeds=st.integers(1, 16), noise=st.floats(0, 1), episodes=st.integers(1, 100))
+@given(seeds=st.integers(1, 16), noise=st.floats(0, 1), episodes=st.integers(2, 100))
 def test_settings_accept_good_values(seeds, noise, episodes):
+    # from 2 episodes: one episode's 417 transitions never fill a batch of 512
     s = Settings(seeds=seeds, sensor_noise=noise, episodes=episodes)
     assert s.seeds == seeds and s.to_dict()["sensor_noise"] == noise
 
@@ -199,15 +200,22 @@ def test_settings_accept_good_values(seeds, noise, episodes):
 @pytest.mark.parametrize(
     "module, argv, message",
     [
-        ("td3_gymnax", ["--eval-every", "0"], "--eval-every must be >= 1"),
-        ("td3_gymnax", ["--eval-episodes", "0"], "--eval-episodes must be >= 1"),
-        ("static_sweep", ["--chunk", "0"], "--chunk must be >= 1"),
-        ("static_sweep", ["--n", "2"], "--n must be an odd integer"),
-        ("static_sweep", ["--domain", "infx8"], "length must be a finite"),
-        ("benchmark", ["solver", "--repeats", "0"], "--repeats must be >= 1"),
-        ("simulate", ["--t-end", "0.001", "--average-from", "0"], "below one time"),
-        ("simulate", ["--domain", "infx8"], "length must be a finite"),
-        ("simulate", ["--eps1", "nan"], "rotation rates must be finite"),
+        ("td3_gymnax", ["--eval-every", "0"], "argument --eval-every: must be >= 1"),
+        (
+            "td3_gymnax",
+            ["--eval-episodes", "0"],
+            "argument --eval-episodes: must be >= 1",
+        ),
+        ("static_sweep", ["--chunk", "0"], "argument --chunk: must be >= 1"),
+        ("static_sweep", ["--n", "2"], "n must be an odd integer"),
+        ("static_sweep", ["--domain", "infx8"], "domain must be a finite number"),
+        ("static_sweep", ["--t-start", "0.001"], "below one time step"),
+        ("benchmark", ["solver", "--repeats", "0"], "--repeats: must be >= 1"),
+        ("simulate", ["--t-end", "0.001", "--t-average", "0.001"], "below one time"),
+        ("simulate", ["--domain", "infx8"], "domain must be a finite number"),
+        ("simulate", ["--eps1", "nan"], "eps1 must be a finite number"),
+        ("simulate", ["--t-start", "0.001"], "below one time step"),
+        ("simulate", ["--t-start", "10", "--t-end", "10.05"], "longer than the run"),
     ],
 )
 def test_clis_answer_bad_options_with_status_2(module, argv, message, capsys):

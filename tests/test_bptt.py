@@ -119,18 +119,35 @@ def test_window_gradients_agree_from_one_start_and_differ_between_starts(env):
 
 
 def test_policy_cli_writes_and_resumes_its_run_folder(tmp_path, monkeypatch):
+    """A run interrupted after its first episode (Ctrl-C in the second) continues
+    with ``--resume DIR`` from its checkpoint: the tables hold each episode once."""
+    from agents import bptt
     from experiments import gradient_control
 
     monkeypatch.setenv("JAXFLOW_CACHE", str(tmp_path / "cache"))
     run = tmp_path / "run"
     args = ["policy", "--cells-per-d", "8", "--t-start", "1", "--t-end", "1.61",
-            "--window", "2", "--run-dir", str(run)]
-    assert gradient_control.main([*args, "--episodes", "1"]) == 0
+            "--window", "2", "--episodes", "2", "--no-progress"]
+    real = bptt.run_episode
+    calls = []
+
+    def interrupted(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(bptt, "run_episode", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        gradient_control.main([*args, "--run-dir", str(run)])
+    monkeypatch.setattr(bptt, "run_episode", real)
+    state = json.loads((run / "config.json").read_text())["state"]
+    assert state["status"] == "failed" and state["done"] == 1
     assert (run / "checkpoint.msgpack").is_file()
-    # Five actions in windows of two: 2 + 2 + 1.
+    # Six actions of 0.12 D/U in windows of two.
     lines = (run / "windows.csv").read_text().splitlines()
     assert lines[0].startswith("episode,window,loss,grad_norm") and len(lines) == 4
-    assert gradient_control.main([*args, "--episodes", "2", "--resume"]) == 0
+    assert gradient_control.main(["policy", "--resume", str(run), "--no-progress"]) == 0
     metrics = (run / "metrics.csv").read_text().splitlines()
     assert [m.split(",")[0] for m in metrics[1:]] == ["1", "2"]
     assert len((run / "windows.csv").read_text().splitlines()) == 7
@@ -139,13 +156,18 @@ def test_policy_cli_writes_and_resumes_its_run_folder(tmp_path, monkeypatch):
     assert sorted(p.name for p in (run / "traces").iterdir()) == [
         "episode_001.npz", "episode_002.npz"]
     assert (run / "gradient_policy.png").is_file()
-    # A second run into the same folder, or a resume with other settings, is refused.
+    manifest = json.loads((run / "config.json").read_text())
+    assert manifest["command"] == "experiments.gradient_control policy"
+    assert manifest["state"]["status"] == "finished"
+    # A second run into the same folder, or a resume with other settings (or more
+    # episodes), is refused.
     with pytest.raises(SystemExit) as err:
-        gradient_control.main([*args, "--episodes", "1"])
+        gradient_control.main([*args, "--run-dir", str(run)])
     assert err.value.code == 2
-    with pytest.raises(SystemExit) as err:
-        gradient_control.main([*args, "--episodes", "3", "--resume", "--lr", "0.1"])
-    assert err.value.code == 2
+    for other in (["--lr", "0.1"], ["--episodes", "3"]):
+        with pytest.raises(SystemExit) as err:
+            gradient_control.main(["policy", "--resume", str(run), *other])
+        assert err.value.code == 2
 
 
 def test_windows_cli_writes_the_study(tmp_path, monkeypatch):
@@ -155,7 +177,7 @@ def test_windows_cli_writes_the_study(tmp_path, monkeypatch):
     run = tmp_path / "study"
     assert gradient_control.main(
         ["windows", "--cells-per-d", "8", "--t-start", "1", "--t-end", "1.61",
-         "--windows", "1", "2", "--starts", "2", "--spacing", "2",
+         "--windows", "1,2", "--starts", "2", "--spacing", "2", "--no-progress",
          "--run-dir", str(run)]) == 0
     rows = json.loads((run / "summary.json").read_text())["rows"]
     assert [r["window"] for r in rows] == [1, 2]
@@ -164,8 +186,9 @@ def test_windows_cli_writes_the_study(tmp_path, monkeypatch):
     assert -1.0 <= rows[0]["cosine_to_longest"] < 1.0 - 1e-6
     assert set(np.load(run / "gradients.npz").files) == {"k1", "k2"}
     assert (run / "gradient_norms.png").is_file()
-    with pytest.raises(SystemExit) as err:  # does not fit in 5 actions
+    with pytest.raises(SystemExit) as err:  # does not fit in 6 actions
         gradient_control.main(["windows", "--cells-per-d", "8", "--t-start", "1",
                                "--t-end", "1.61", "--windows", "4", "--starts", "3",
                                "--run-dir", str(tmp_path / "x")])
     assert err.value.code == 2
+    assert not (tmp_path / "x").exists()

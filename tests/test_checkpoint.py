@@ -136,20 +136,22 @@ def test_experiment_resume_is_bit_identical(tmp_path, protocol):
         "--env", "Pendulum-v1", "--seeds", "2", "--protocol", protocol,
         "--episodes", "4", "--hidden", "16", "16", "--batch", "32",
         "--max-steps", "20", "--eval-every", "1", "--eval-episodes", "2",
-        "--updates", "8", "--warmup-episodes", "1", "--no-progress",
+        "--warmup-episodes", "1", "--no-progress",
+        *(["--updates", "8"] if protocol == "episodic" else []),
     ]  # fmt: skip
     straight, parted = tmp_path / "straight", tmp_path / "parted"
-    td3_gymnax.main([*common, "--out", str(straight), "--json", str(straight / "r")])
-    td3_gymnax.main([*common, "--out", str(parted), "--stop-after", "2"])
-    td3_gymnax.main([*common, "--out", str(parted), "--resume", "--json",
-                     str(parted / "r")])  # fmt: skip
+    ja_path, jb_path = tmp_path / "straight.json", tmp_path / "parted.json"
+    td3_gymnax.main([*common, "--run-dir", str(straight), "--json", str(ja_path)])
+    td3_gymnax.main([*common, "--run-dir", str(parted), "--stop-after", "2"])
+    assert json.loads((parted / "config.json").read_text())["state"]["done"] == 2
+    td3_gymnax.main([*common, "--resume", str(parted), "--json", str(jb_path)])
     # The raw saved state dicts, leaf by leaf: every bit of agent, buffer, keys.
     a, b = (
         serialization.msgpack_restore((p / checkpoint.FILENAME).read_bytes())
         for p in (straight, parted)
     )
     chex.assert_trees_all_equal(a, b)
-    ja, jb = (json.loads((p / "r").read_text()) for p in (straight, parted))
+    ja, jb = (json.loads(p.read_text()) for p in (ja_path, jb_path))
     assert ja["eval_return"] == jb["eval_return"]
     assert ja["train_return"] == jb["train_return"]
     assert ja["final_eval_per_seed"] == jb["final_eval_per_seed"]

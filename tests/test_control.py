@@ -66,7 +66,7 @@ def test_gradient_control_cli_writes_its_run_folder(tmp_path, monkeypatch):
     rc = gradient_control.main(
         ["static", "--preset", "paper", "--cells-per-d", "8", "--t-start", "1",
          "--t-settle", "0.2", "--t-average", "0.4", "--iterations", "3",
-         "--run-dir", str(run)]
+         "--no-progress", "--run-dir", str(run)]
     )
     assert rc == 0
     summary = json.loads((run / "summary.json").read_text())
@@ -75,8 +75,12 @@ def test_gradient_control_cli_writes_its_run_folder(tmp_path, monkeypatch):
     lines = (run / "metrics.csv").read_text().splitlines()
     assert lines[0].startswith("iteration,eps1,eps2,cd") and len(lines) == 4
     assert (run / "gradient_static.png").is_file()
-    with pytest.raises(SystemExit) as err:
-        gradient_control.main(["static", "--start", "9", "0"])
+    manifest = json.loads((run / "config.json").read_text())
+    assert manifest["command"] == "experiments.gradient_control static"
+    assert manifest["state"]["status"] == "finished"
+    with pytest.raises(SystemExit) as err:  # the start outside the box
+        gradient_control.main(["static", "--eps1", "9", "--run-dir",
+                               str(tmp_path / "other")])
     assert err.value.code == 2
     # A --reference that holds no sweep is refused before any solver work.
     with pytest.raises(SystemExit) as err:

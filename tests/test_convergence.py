@@ -50,26 +50,33 @@ def test_table_orders_follow_the_rows():
 
 
 def test_study_runs_writes_and_resumes(tmp_path, capsys):
-    args = ["--re", "100", "--cells", "6,4,8", "--t-end", "0.6", "--average-from",
-            "0.3", "--out", str(tmp_path)]
-    out = convergence.main(args)
-    assert [r["cells_per_d"] for r in out["rows"]] == [4, 6, 8]
+    folder = tmp_path / "conv"
+    args = ["--re", "100", "--cells-per-d", "10,8,12", "--domain", "9x6", "--t-end",
+            "0.6", "--t-average", "0.3", "--no-progress"]
+    out = convergence.main(args + ["--run-dir", str(folder)])
+    assert [r["cells_per_d"] for r in out["rows"]] == [8, 10, 12]
     assert all(np.isfinite(r["cd"]) and r["cd"] > 0 for r in out["rows"])
-    stored = json.loads((tmp_path / "convergence.json").read_text())
-    assert stored["rows"] == out["rows"] and stored["immersion"] == "bdim"
-    stamp = (tmp_path / "n6.json").stat().st_mtime_ns
-    again = convergence.main(args)  # resumes: nothing is rerun
-    assert (tmp_path / "n6.json").stat().st_mtime_ns == stamp
-    assert again["rows"] == out["rows"]
+    stored = json.loads((folder / "convergence.json").read_text())
+    same = json.dumps  # the rows hold NaN (no Strouhal number in 0.3 D/U)
+    assert same(stored["rows"]) == same(out["rows"]) and stored["immersion"] == "bdim"
+    manifest = json.loads((folder / "config.json").read_text())
+    assert manifest["command"] == "experiments.convergence"
+    assert manifest["state"]["files"] == ["n10.json", "n12.json", "n8.json"]
+    stamp = (folder / "n10.json").stat().st_mtime_ns
+    again = convergence.main(["--resume", str(folder)])  # finished: nothing is rerun
+    assert (folder / "n10.json").stat().st_mtime_ns == stamp
+    assert same(again["rows"]) == same(out["rows"])
     assert "Cd order" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--cells", "16,x"], "comma-separated"),
-    (["--cells", "2,4,8"], ">= 4"),
-    (["--t-end", "10", "--average-from", "20"], "average-from"),
+    (["--cells-per-d", "16,x"], "expected a comma list of integers"),
+    (["--cells-per-d", "2,4,8"], "do not resolve the bodies"),
+    (["--t-end", "10", "--t-average", "20"], "longer than the run"),
 ])
 def test_bad_options_are_refused(tmp_path, argv, message, capsys):
-    with pytest.raises(SystemExit):
-        convergence.main(argv + ["--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as err:
+        convergence.main(argv + ["--run-dir", str(tmp_path / "conv")])
+    assert err.value.code == 2
     assert message in capsys.readouterr().err
+    assert not (tmp_path / "conv").exists()

@@ -1,4 +1,7 @@
-"""The main job (experiments.drag_reduction) and the power task on a coarse grid."""
+"""The main job (experiments.drag_reduction) and the power task on a coarse grid.
+
+The refusals of bad input, the resume rules and the Python API's checks are in
+test_learning_runs.py."""
 
 import csv
 import json
@@ -20,7 +23,8 @@ from experiments import drag_reduction, flow_control, power_gain
 from experiments.flow_control import Settings, SettingsError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-# 8 cells per D (128 x 64), 1 D/U of control from t = 1: 9 actions per episode.
+# 8 cells per D (128 x 64; dt 0.12/7, 7 steps per action), 1 D/U of control from
+# t = 1: 9 actions per episode, the late window t >= 1.75 its last 3.
 SMALL = [
     "--cells-per-d",
     "8",
@@ -28,8 +32,10 @@ SMALL = [
     "1",
     "--t-end",
     "2",
+    "--t-settle",
+    "0.75",
     "--batch",
-    "32",
+    "8",
     "--updates",
     "10",
     "--hidden",
@@ -106,23 +112,25 @@ def test_run_folder_holds_everything_the_issue_lists(cache, tmp_path):
         "traces",
     } <= names
     config = json.loads((run_dir / "config.json").read_text())
+    assert config["command"] == "experiments.drag_reduction"
     assert config["settings"]["reward"] == "drag" and config["devices"]
-    assert config["package_version"] and config["task"]["n_actions"] == 9
+    assert config["packages"]["jax"] and config["task"]["n_actions"] == 9
+    assert config["task"]["steps_per_action"] == 7  # dt 0.12/7 at 8 cells per D
+    assert config["state"]["status"] == "finished" and config["state"]["done"] == 3
     rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
     assert [(int(r["episode"]), int(r["seed"])) for r in rows] == [
         (e, s) for e in (1, 2, 3) for s in (0, 1)
     ]
     # Evaluations after episodes 2 and 3 (the last); none after episode 1.
-    assert [np.isnan(float(r["eval_return"])) for r in rows[::2]] == [
-        True,
-        False,
-        False,
-    ]
+    for key in ("eval_return", "eval_cd_late_mean", "eval_eps2_late_std"):
+        assert [np.isnan(float(r[key])) for r in rows[::2]] == [True, False, False]
     with np.load(run_dir / "traces" / "episode_002.npz") as d:
         assert d["cd"].shape == (2, 9) and d["eps"].shape == (2, 9, 2)
         assert np.abs(d["eps"]).max() <= 5.0 + 1e-5
-        # The late window of the short episode is its last quarter (t >= 6 is out).
-        late = d["cd"][:, 9 - 2 :]
+        # The late window t >= t_start + t_settle = 1.75: the last 3 actions.
+        in_late = d["t"] >= 1.75 - 1e-9
+        assert in_late.sum() == 3
+        late = d["cd"][:, in_late]
         row = rows[2]
         np.testing.assert_allclose(
             float(row["cd_late_mean"]), late[0].mean(), rtol=1e-5
@@ -137,10 +145,23 @@ def test_run_folder_holds_everything_the_issue_lists(cache, tmp_path):
         np.testing.assert_allclose(
             d["reward"], -np.sign(d["cd"]) * d["cd"] ** 2, rtol=1e-5
         )
+        # The deterministic evaluation's late window is the training episode's.
+        np.testing.assert_allclose(
+            float(row["eval_cd_late_mean"]),
+            d["eval_cd"][0, in_late].mean(),
+            rtol=1e-5,
+        )
     summary = json.loads((run_dir / "summary.json").read_text())
     ref = summary["reference"]
     assert ref["target_cd_95"] == pytest.approx(2.0 - 0.95 * 2.0)
     assert len(ref["first_episode_reaching_95"]) == 2
+    # The evaluation per episode (None where none ran) and its 95 % episode.
+    assert summary["eval_cd_late_mean"][0] == [None, None]
+    assert summary["eval_cd_late_mean"][2] == pytest.approx(
+        [float(r["eval_cd_late_mean"]) for r in rows[4:6]], rel=1e-5
+    )
+    assert len(ref["first_eval_episode_reaching_95"]) == 2
+    assert summary["final_eval_cd_late_per_seed"] == summary["eval_cd_late_mean"][2]
 
 
 def kill_after_first_checkpoint(args, limit=120.0):
@@ -204,46 +225,6 @@ def test_kill_9_then_resume_continues_bit_for_bit(cache, tmp_path):
                 np.testing.assert_array_equal(a[k], b[k])
 
 
-@pytest.mark.parametrize(
-    "extra, message",
-    [
-        (["--episodes", "0"], "episodes must be >= 1"),
-        (["--seeds", "0"], "seeds must be >= 1"),
-        (["--eval-every", "0"], "eval_every must be >= 1"),
-        (["--preset", "nope"], "preset must be one of"),
-        (["--case", "IV"], "case must be one of"),
-        (["--case", "I", "--reward", "drag"], "--case sets the reward"),
-        (["--sensor-noise", "-1"], "sensor_noise must be"),
-        (["--t-end", "0.5"], "t_end must be after"),
-        (["--cells-per-d", "0"], "cells_per_d must be >= 1"),
-        (["--eps-max", "6"], "eps_max must be"),
-        (["--lr", "nan"], "learning_rate must be"),
-    ],
-)
-def test_bad_input_gets_one_line_and_status_2(tmp_path, capsys, extra, message):
-    with pytest.raises(SystemExit) as err:
-        drag_reduction.main([*SMALL, "--run-dir", str(tmp_path / "r"), *extra])
-    assert err.value.code == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and message in lines[0], lines
-    assert not (tmp_path / "r").exists()  # nothing was written or computed
-
-
-def test_run_folder_problems_are_refused(tmp_path, capsys):
-    blocker = tmp_path / "file"
-    blocker.write_text("")
-    not_a_run = tmp_path / "empty"
-    not_a_run.mkdir()
-    for extra, message in [
-        (["--run-dir", str(blocker / "sub")], "not writable"),
-        (["--resume", str(not_a_run)], "not a run folder"),
-    ]:
-        with pytest.raises(SystemExit) as err:
-            drag_reduction.main([*SMALL, *extra])
-        assert err.value.code == 2
-        assert message in capsys.readouterr().err
-
-
 def test_resume_refuses_other_settings_naming_the_field(cache, tmp_path, capsys):
     run_dir = tmp_path / "r"
     drag_reduction.main([*SMALL, "--episodes", "1", "--run-dir", str(run_dir)])
@@ -253,13 +234,16 @@ def test_resume_refuses_other_settings_naming_the_field(cache, tmp_path, capsys)
             [*SMALL, "--episodes", "1", "--lr", "1e-3", "--resume", str(run_dir)]
         )
     assert err.value.code == 2
-    assert "'learning_rate'" in capsys.readouterr().err
+    assert "--lr is 0.0001 in the run folder but 0.001 here" in capsys.readouterr().err
     # --resume alone takes the stored settings (a finished run: redraws, trains no more)
     assert drag_reduction.main(["--resume", str(run_dir), "--no-progress"]) == 0
+    assert "the run is finished (1 of 1 episodes)" in capsys.readouterr().out
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["settings"]["cells_per_d"] == 8 and summary["episodes_done"] == 1
-    with pytest.raises(SystemExit):  # a second run into the same folder
+    with pytest.raises(SystemExit) as err:  # a second run into the same folder
         drag_reduction.main([*SMALL, "--episodes", "1", "--run-dir", str(run_dir)])
+    assert err.value.code == 2
+    assert f"use --resume {run_dir}" in capsys.readouterr().err
 
 
 def test_cases_set_reward_and_filter():
@@ -284,10 +268,11 @@ def test_kalman_case_filters_the_observation(cache, tmp_path):
         cells_per_d=8,
         t_start=1.0,
         t_end=2.0,
+        t_settle=0.75,
         case="I",
         sensor_noise=0.5,
         episodes=1,
-        batch_size=32,
+        batch_size=8,
         updates=10,
         hidden=(16, 16),
     )
@@ -319,6 +304,7 @@ def test_power_gain_measures_cd0_and_rewards_eta(cache, tmp_path):
     )
     summary = json.loads((tmp_path / "p.json").read_text())
     config = json.loads((run_dir / "config.json").read_text())
+    assert config["command"] == "experiments.power_gain"
     cd0, c_f = summary["cd0"], config["env_params"]["c_f"]
     assert 0.5 < cd0 < 4.0
     assert c_f == pytest.approx(0.027 / 62.5 ** (1 / 7), rel=1e-6)  # Re_d 62.5
@@ -359,23 +345,158 @@ def test_two_forced_cpu_devices_share_the_seeds(cache, tmp_path):
     assert len(rows) == 4 and all(np.isfinite(float(r["cd_all_mean"])) for r in rows)
 
 
-def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys):
+def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys, monkeypatch):
+    """One run folder of the ablation holding a full run folder per case; the two
+    reference points measured once for the three; a resume of the finished ablation
+    computes nothing."""
     from experiments import kalman_ablation
 
+    monkeypatch.chdir(tmp_path)  # no runs/sweep-paper here
     out = tmp_path / "ablation"
     args = [*SMALL, "--episodes", "2", "--seeds", "2", "--sensor-noise", "1.0"]
-    assert kalman_ablation.main([*args, "--out", str(out)]) == 0
+    assert kalman_ablation.main([*args, "--run-dir", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("no static sweep of this flow") == 1
     result = json.loads((out / "ablation.json").read_text())
     assert [c["case"] for c in result["cases"]] == ["I", "II", "III"]
     assert (out / "ablation.png").is_file()
+    manifest = json.loads((out / "config.json").read_text())
+    assert manifest["command"] == "experiments.kalman_ablation"
+    assert manifest["state"]["status"] == "finished"
+    assert manifest["state"]["done"] == 3 and manifest["state"]["unit"] == "cases"
     expected = {
         "I": ("drag-lift", "kalman"),
         "II": ("drag-lift", "none"),
         "III": ("drag", "kalman"),
     }
+    cd0 = set()
     for case, (reward, filt) in expected.items():
         config = json.loads((out / f"case-{case}" / "config.json").read_text())
+        assert config["command"] == "experiments.drag_reduction"
+        assert config["state"]["status"] == "finished"
         assert (config["settings"]["reward"], config["settings"]["filter"]) == (
             reward, filt)
         assert config["settings"]["sensor_noise"] == 1.0
-    assert "| III |" in capsys.readouterr().out
+        summary = json.loads((out / f"case-{case}" / "summary.json").read_text())
+        assert "measured once for the three cases" in summary["reference"]["source"]
+        cd0.add(summary["reference"]["cd0"])
+        assert not (out / f"case-{case}" / "reference_points.json").exists()
+    assert len(cd0) == 1 and (out / "reference_points.json").is_file()
+    assert "| III |" in printed
+
+    # the finished ablation resumed: tables and figures again, nothing trained
+    def computed(*a, **k):
+        raise AssertionError("computed on the resume of a finished ablation")
+
+    from experiments import static_sweep
+
+    monkeypatch.setattr(flow_control, "Experiment", computed)
+    monkeypatch.setattr(static_sweep, "make_batch_runner", computed)
+    assert kalman_ablation.main(["--resume", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("the run is finished") == 3 and "| III |" in printed
+
+
+def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
+    cache, tmp_path, monkeypatch, capsys
+):
+    """The README's first command on a fresh clone: no runs/sweep-* anywhere, so the
+    run measures Cd0 and the corner point itself, records where they came from, draws
+    them, lists every figure, and warns about the overlapping bands once."""
+    import warnings
+
+    from experiments import static_sweep
+    from jaxflow import brinkman
+    from jaxflow.bodies import BandOverlapWarning
+    from jaxflow.wake import developed_wake
+
+    monkeypatch.chdir(tmp_path)  # no runs/sweep-paper here
+    monkeypatch.setattr(brinkman, "_WARNED", set())  # as in a fresh process
+    phases = []
+    phase = flow_control._ProgressBar.phase
+    monkeypatch.setattr(
+        flow_control._ProgressBar,
+        "phase",
+        lambda self, p, e: (phases.append((p, e)), phase(self, p, e)),
+    )
+    run_dir = tmp_path / "run"
+    args = [*SMALL, "--batch", "8", "--episodes", "2", "--run-dir", str(run_dir)]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default", BandOverlapWarning)
+        assert drag_reduction.main(args) == 0
+    out = capsys.readouterr()
+    overlap = [w for w in caught if issubclass(w.category, BandOverlapWarning)]
+    assert len(overlap) == 1, [str(w.message) for w in overlap]
+    note = str(overlap[0].message)
+    assert "\n" not in note and "see VALIDATION.md" in note
+    assert "main/control1 (gap 0.20 cells)" in note
+    assert (out.out + out.err).count("smoothing bands overlap") <= 1
+    assert out.out.count("no static sweep of this flow") == 1
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["warnings"] == [note]
+    ref = summary["reference"]
+    assert ref["source"] == flow_control.STATIC_SOURCE
+    assert np.isfinite(ref["cd0"]) and np.isfinite(ref["cd_star"])
+    assert ref["eps_star"] == [-5.0, 5.0]
+    assert len(ref["first_episode_reaching_95"]) == 1
+    # The same two points run one at a time, straight from the static sweep's code.
+    flow = Settings(
+        cells_per_d=8, t_start=1.0, t_end=2.0, t_settle=0.75, batch_size=8
+    ).flow_config()
+    n_settle, n_average = (int(round(t / flow.dt)) for t in (5.0, 10.0))
+    direct = static_sweep.make_batch_runner(flow, n_settle, n_average, 400)
+    wake = developed_wake(flow, 1.0, progress=False)
+    for rotation, value in (([0, 0, 0], ref["cd0"]), ([0, -5, 5], ref["cd_star"])):
+        cd = direct(wake, np.array([rotation], float))["cd_mean"][0]
+        assert value == pytest.approx(float(cd), rel=1e-4, abs=1e-5)
+
+    pngs = {str(p) for p in run_dir.glob("*.png")}
+    assert "vorticity_episode_001.png" in {pathlib.Path(p).name for p in pngs}
+    assert pngs <= set(summary["figures"]) and pngs
+    printed = out.out.strip().splitlines()
+    assert printed[-1] == f"summary: {run_dir / 'summary.json'}"
+    assert printed[-2].startswith("figures: learning_curve.png")
+    assert "vorticity_episode_001.png" in printed[-2]
+    assert any("seed 0: " in line for line in printed)
+    # The trainer announced each phase: acting, then the updates (the buffer holds a
+    # batch of 8 after the first episode's 9 actions).
+    assert phases == [("acting", 1), ("updates", 1), ("acting", 2), ("updates", 2)]
+
+    # A resume finds the two points in the run folder and does not measure again.
+    stored = (run_dir / flow_control.REFERENCE_POINTS).read_text()
+    assert drag_reduction.main(["--resume", str(run_dir), "--no-progress"]) == 0
+    assert "no static sweep" not in capsys.readouterr().out
+    assert (run_dir / flow_control.REFERENCE_POINTS).read_text() == stored
+    again = json.loads((run_dir / "summary.json").read_text())["reference"]
+    assert (again["cd0"], again["cd_star"]) == (ref["cd0"], ref["cd_star"])
+
+
+def test_progress_bar_counts_actions_and_names_the_phase():
+    from types import SimpleNamespace
+
+    exp = SimpleNamespace(
+        task=SimpleNamespace(n_actions=9),
+        train_config=SimpleNamespace(steps_per_call=4),
+    )
+    bar = flow_control._ProgressBar(Settings(episodes=3), exp, 0, enabled=True)
+    assert bar.total == bar.bar.total == 3 * 9
+    assert bar.post["phase"] == "compiling"
+    bar.phase("acting", 1)
+    assert bar.post["phase"] == "compiling"  # the first chunk has not returned
+    logs = {"cd": np.ones((1, 4)), "cl": np.zeros((1, 4))}
+    for j in range(3):  # 4 + 4 + 1 actions
+        bar.chunk("train", j, logs)
+        assert bar.post["phase"] == "acting"
+    assert bar.bar.n == 9
+    bar.phase("updates", 1)
+    assert bar.post["phase"].startswith("updates")
+    bar.phase("acting", 2)
+    assert bar.post["phase"] == "acting"
+    bar.close()
+    with_eval = Settings(episodes=3, eval_every=2)  # evaluations after 2 and 3
+    resumed = flow_control._ProgressBar(with_eval, exp, 2, enabled=True)
+    assert resumed.total == (3 + 2) * 9 and resumed.bar.n == (2 + 1) * 9
+    resumed.phase("evaluation", 3)
+    assert resumed.post["phase"].startswith("evaluation")
+    resumed.close()

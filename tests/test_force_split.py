@@ -17,7 +17,7 @@ from jaxflow.grid import Grid
 
 
 def _args(**kw):
-    base = ["--t-end", "0.3", "--cells", "24"]
+    base = ["--t-end", "0.3", "--cells-per-d", "24", "--no-progress"]
     for k, v in kw.items():
         base += [f"--{k.replace('_', '-')}", str(v)]
     return base
@@ -63,7 +63,7 @@ def test_splits_agree_where_masks_do_not_overlap_and_differ_where_they_do():
 
 
 def test_bad_options_exit_with_status_2():
-    for bad in (["--cells", "x"], ["--gap", "0"], ["--cells", "2"]):
+    for bad in (["--cells-per-d", "x"], ["--gap", "0"], ["--cells-per-d", "2"]):
         with pytest.raises(SystemExit) as err:
             force_split.main(bad)
         assert err.value.code == 2
@@ -80,7 +80,7 @@ def test_the_split_ambiguity_vanishes_as_the_gap_is_resolved(u_in):
     difference shrinks with every refinement and is gone once the bands separate;
     the total does not depend on the split."""
     rows = force_split.main(["--gap", "0.025", "--u-in", str(u_in), "--t-end", "2",
-                             "--cells", "24,48,96"])
+                             "--cells-per-d", "24,48,96", "--no-progress"])
     diff = [abs(r["main_share"] - r["main_own"]) for r in rows]
     assert diff[0] > 3 * diff[1] > 0
     assert diff[2] < 1e-4

@@ -11,10 +11,9 @@ from experiments import grid_study
 def test_grid_study_writes_resumes_and_refuses(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("JAXFLOW_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "grid"
-    args = ["--preset", "paper", "--cells", "8", "--eps", "0,5",
-            "--t-start", "2", "--t-settle", "0.5", "--t-average", "1", "--out",
-            str(out)]
-    table = grid_study.main(args)
+    args = ["--preset", "paper", "--cells-per-d", "8", "--eps-list", "0,5",
+            "--t-start", "2", "--t-settle", "0.5", "--t-average", "1", "--no-progress"]
+    table = grid_study.main(args + ["--run-dir", str(out)])
     rows = table["rows"]
     assert [(r["cells_per_d"], r["eps"]) for r in rows] == [(8, 0.0), (8, 5.0)]
     for r in rows:
@@ -24,11 +23,11 @@ def test_grid_study_writes_resumes_and_refuses(tmp_path, monkeypatch, capsys):
     # Spinning the control cylinders at eps_max cuts the main cylinder's drag.
     assert rows[1]["cd"]["main"] < rows[0]["cd"]["main"]
     capsys.readouterr()
-    again = grid_study.main(args)  # every point is there: nothing is rerun
+    again = grid_study.main(["--resume", str(out)])  # finished: nothing is rerun
     assert capsys.readouterr().out == ""
     assert again["rows"] == json.loads((out / "grid_study.json").read_text())["rows"]
     with pytest.raises(SystemExit) as err:
-        grid_study.main([*args[:4], "--eps", "x", "--out", str(out)])
+        grid_study.main([*args[:4], "--eps-list", "x", "--run-dir", str(out)])
     assert err.value.code == 2
 
 

@@ -39,3 +39,43 @@ def test_reference_snapshot_if_present():
     s = read_bdim(path, 384, 192, 24)
     assert float(s.t) == pytest.approx(100.0, abs=0.05)
     np.testing.assert_allclose(np.asarray(s.u[0]), 1.0)  # uniform inflow
+
+
+def test_lilypad_compare_cli_on_a_small_snapshot(tmp_path, monkeypatch, capsys):
+    """The command end to end on a uniform-stream snapshot of the published_code grid
+    at 8 cells/D: both continuations over the same window, the JSON written."""
+    import json
+
+    from experiments import lilypad_compare
+
+    monkeypatch.setenv("JAXFLOW_CACHE", str(tmp_path / "cache"))
+    nx, ny = 128, 64
+    snap = tmp_path / "s.bdim"
+    snap.write_text("800\n0.18\n" + "1.0, 0.0, 0.0\n" * ((nx + 2) * (ny + 2)))
+    out = tmp_path / "lilypad.json"
+    result = lilypad_compare.main(
+        [
+            "--snapshot",
+            str(snap),
+            "--cells-per-d",
+            "8",
+            "--t-start",
+            "0.5",
+            "--t-settle",
+            "0.1",
+            "--t-average",
+            "0.4",
+            "--no-progress",
+            "--json",
+            str(out),
+        ]
+    )
+    assert json.loads(out.read_text())["snapshot_t"] == pytest.approx(100.0)
+    assert result["snapshot_pressure_cd"] == pytest.approx(0.0, abs=1e-6)
+    for label, start in (("from_lilypad", 100.0), ("from_ours", 0.5)):
+        r = result[label]
+        assert r["t_average_from"] == pytest.approx(start + 0.1, abs=0.03)
+        assert r["t_end"] == pytest.approx(start + 0.5, abs=0.03)
+        assert np.isfinite(r["total"]["cd_mean"])
+        assert set(r["centreline_u_mean"]) == {"1D", "2D", "4D"}
+    assert "from_ours" in capsys.readouterr().out

@@ -329,7 +329,9 @@ def test_momentum_balance_cli(tmp_path, monkeypatch, capsys):
         [
             "--preset",
             "paper",
-            "--eps",
+            "--eps1",
+            "-2",
+            "--eps2",
             "2",
             "--cells-per-d",
             "8",
@@ -359,7 +361,12 @@ def test_momentum_balance_cli(tmp_path, monkeypatch, capsys):
     ):
         assert row in printed
     stored = json.loads(out.read_text())
-    assert stored["eps"] == [-2.0, 2.0] and stored["balance"]["steps"] == 40
+    # no --dt at 8 cells/D: 0.0075 * 24 / 8 = 0.0225 is above 0.8 of the stability
+    # limit at |eps| <= 5 (0.8 / (5 / 0.125 + 4 / 500 / 0.125^2) = 0.01975), which is
+    # used, rounded down to three digits
+    assert stored["config"]["dt"] == pytest.approx(0.0197)
+    assert stored["eps"] == [-2.0, 2.0]
+    assert stored["balance"]["steps"] == round(0.3 / 0.0197)
     b = result["balance"]
     assert b["cv"]["bodies"] == ["main", "control1", "control2"]
     assert_terms_add_up(b)
@@ -367,10 +374,10 @@ def test_momentum_balance_cli(tmp_path, monkeypatch, capsys):
         sum(np.asarray(v["total"]) for v in b["per_body"].values()), b["bodies_total"]
     )
     for bad in (
-        ["--eps", "nan"],
-        ["--eps", "1", "--margin", "20"],
-        ["--eps", "1", "--t-average", "0"],
-        ["--eps", "1", "--margin", "0.1", "--cells-per-d", "8"],
+        ["--eps1", "nan"],
+        ["--eps2", "1", "--margin", "20"],
+        ["--eps2", "1", "--t-average", "0"],
+        ["--eps2", "1", "--margin", "0.1", "--cells-per-d", "8"],
     ):
         with pytest.raises(SystemExit) as err:
             momentum_balance.main(bad)

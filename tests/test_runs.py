@@ -13,6 +13,8 @@ from __future__ import annotations
 import json
 import pathlib
 import shutil
+import socket
+import subprocess
 import tempfile
 
 import hypothesis.strategies as st
@@ -20,6 +22,7 @@ import pytest
 from hypothesis import settings
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
+from agents import runfolder
 from experiments import cli, runs
 
 COMMANDS = ("toy.alpha", "toy.beta")
@@ -297,3 +300,43 @@ def test_two_folders_refused(tmp_path):
             "toy.alpha",
             build=build,
         )
+
+
+def test_resume_of_a_folder_without_a_manifest(tmp_path):
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(runs.RunError, match="no manifest .*; not a run folder of toy"):
+        runs.open_resume(tmp_path, "toy.alpha")
+
+
+def test_runs_is_agents_runfolder(monkeypatch):
+    """experiments.runs re-exports agents.runfolder (the same objects); its
+    check_memory reads runs.total_memory, so a test can patch it there."""
+    for name in runs.__all__:
+        if name != "check_memory":
+            assert getattr(runs, name) is getattr(runfolder, name), name
+    assert runs._json_value is runfolder.json_value
+    assert cli.HelpFormatter is runfolder.HelpFormatter
+    monkeypatch.setattr(runs, "total_memory", lambda: 2**30)
+    with pytest.raises(runs.RunError, match=r"this machine has 1\.0 GiB"):
+        runs.check_memory(2**30, "a run")
+
+
+def test_live_pid_of_another_program_is_no_run():
+    """A live pid that is not a python (a recycled one) does not hold a run; with
+    ``program=None`` (agents.serve) any live process does."""
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        manifest = {
+            "state": {"status": "running"},
+            "host": socket.gethostname(),
+            "pid": sleeper.pid,
+        }
+        assert runs.live_pid(manifest) is None
+        assert runs.live_pid(manifest, program=None) == sleeper.pid
+        assert (
+            runs.live_pid({**manifest, "state": {"status": "failed"}}, program=None)
+            is None
+        )
+    finally:
+        sleeper.kill()
+        sleeper.wait()

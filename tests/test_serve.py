@@ -2,8 +2,10 @@
 training, checkpoints, and a real server in a subprocess driven as the lab would."""
 
 import http.client
+import json
 import math
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -356,14 +358,20 @@ def test_fresh_init_and_restore_in_process(tmp_path):
     a.save(0)
     a.start_episode(-1)
     want = a.request_deterministic_action("0.3_0.9")
-    b = make_agent(tmp_path, filter="none")
+    a.close()
+    # The folder served again (the one way: resume) restores what it saved.
+    b = AgentServer(ServeConfig(run_dir=str(tmp_path), filter="none", **TINY),
+                    resume=True)
     assert b.init(1) is True
     assert b.episode == 1 and b.buffer_size == 8 and int(b._agent.step) == 20
     b.start_episode(-1)
     assert b.request_deterministic_action("0.3_0.9") == want
     assert b.init(-1) is False and b.episode == 0 and b.buffer_size == 0
-    c = AgentServer(ServeConfig(run_dir=str(tmp_path), **{**TINY, "hidden": (8,)}),
+    # A checkpoint copied into another agent's folder does not fit it: a fault.
+    other = tmp_path / "other"
+    c = AgentServer(ServeConfig(run_dir=str(other), **{**TINY, "hidden": (8,)}),
                     warm_up=False)
+    shutil.copytree(tmp_path / "checkpoints", other / "checkpoints")
     faults(c.restore, 1, code=rpc.BAD_ARGUMENT, match="does not fit")
 
 
@@ -375,6 +383,52 @@ def test_requests_are_fast_after_warm_up(agent):
         agent.request_stochastic_action(f"0.{i % 10}_1.1")
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 5e-3  # ~0.1 ms measured; a retrace would be ~50 ms
+
+
+# -- the run folder -------------------------------------------------------------------
+
+
+def test_serve_follows_agents_runfolder():
+    """The server's run folder is agents.runfolder's (no copy of its own), reached
+    without importing experiments/."""
+    from agents import runfolder
+
+    assert serve.RunDirError is runfolder.RunError
+    assert serve.build_parser().formatter_class is runfolder.HelpFormatter
+    code = ("import sys, agents.serve; print(sorted(m for m in sys.modules "
+            "if m.split('.')[0] == 'experiments'))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_resume_takes_free_options_and_refuses_a_live_server(tmp_path):
+    d = tmp_path / "run"
+    parser = serve.build_parser()
+    args, _ = serve.resolve_args(parser, ["--run-dir", str(d), *TINY_ARGS])
+    AgentServer(serve.config_from_args(args), warm_up=False,
+                record={"options": vars(args)}).close()
+    # Where to listen, the token and the logging may change; nothing else.
+    args, resume = serve.resolve_args(parser, [
+        "--resume", str(d), "--host", "0.0.0.0", "--port", "0", "--token", "t",
+        "--verbose"])
+    assert resume and args.host == "0.0.0.0" and args.token == "t" and args.verbose
+    assert args.run_dir == str(d) and args.hidden == [16, 16] and args.batch == 8
+    with pytest.raises(serve.RunDirError, match="--seed is 0 in the run folder but 1"):
+        serve.resolve_args(parser, ["--resume", str(d), "--seed", "1"])
+    # Any live process of this machine holding it refuses it, not only a python one.
+    m = json.loads((d / "config.json").read_text())
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        m["state"]["status"], m["pid"] = "running", sleeper.pid
+        m["host"] = socket.gethostname()
+        (d / "config.json").write_text(json.dumps(m))
+        with pytest.raises(serve.RunDirError,
+                           match=rf"still serving it \(process {sleeper.pid} "):
+            serve.resolve_args(parser, ["--resume", str(d)])
+    finally:
+        sleeper.kill()
+        sleeper.wait()
 
 
 # -- a real server in a subprocess -----------------------------------------------------
@@ -398,26 +452,30 @@ def env_without_token():
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    run = tmp_path_factory.mktemp("served")
-    np.savetxt(run / "cal.txt", CAL, header="example calibration, lbf per volt")
-    return run
+def base(tmp_path_factory):
+    """The calibration and the servers' logs; the run folders are made by them."""
+    folder = tmp_path_factory.mktemp("served")
+    np.savetxt(folder / "cal.txt", CAL, header="example calibration, lbf per volt")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def run_dir(base):
+    return base / "first"
 
 
 @pytest.fixture(scope="module", autouse=True)
-def launched(run_dir):
+def launched(base, run_dir):
     """Both servers start with the module, so they compile while the in-process
-    tests run: ``first`` (case I, with the calibration) and ``second`` (a token,
-    restoring the first's checkpoint later)."""
-    token_env = env_without_token()
-    token_env["JAXFLOW_TOKEN"] = "s3cret"
+    tests run: ``first`` (case I, with the calibration) and ``second`` (a token on
+    its command line, restoring the first's checkpoint later)."""
     servers = {
         "first": Served(["--port", "0", "--run-dir", str(run_dir), "--case", "I",
-                         "--calibration", str(run_dir / "cal.txt"), *TINY_ARGS],
-                        run_dir / "first.log", env_without_token()),
-        "second": Served(["--port", "0", "--run-dir", str(run_dir / "second"),
-                          "--case", "I", *TINY_ARGS], run_dir / "second.log",
-                         token_env),
+                         "--calibration", str(base / "cal.txt"), *TINY_ARGS],
+                        base / "first.log", env_without_token()),
+        "second": Served(["--port", "0", "--run-dir", str(base / "second"),
+                          "--case", "I", "--token", "s3cret", *TINY_ARGS],
+                         base / "second.log", env_without_token()),
     }
     yield servers
     for server in servers.values():
@@ -430,6 +488,11 @@ def first(launched):
 
 
 def test_served_episodes_string_and_voltage_modes(first, run_dir):
+    manifest = json.loads((run_dir / "config.json").read_text())
+    assert manifest["command"] == "agents.serve"
+    assert manifest["state"]["status"] == "running"
+    assert manifest["settings"]["filter"] == "kalman"
+    assert manifest["packages"]["jax"] and manifest["options"]["case"] == "I"
     c = first.client()
     assert c.init(-1) is False
     # A string (simulation) episode, as the published Lily-Pad client runs it.
@@ -460,6 +523,7 @@ def test_served_episodes_string_and_voltage_modes(first, run_dir):
     rows = (run_dir / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[:4] for r in rows[1:]] == [["1", "3000", "3000", "11"],
                                                     ["2", "100", "100", "11"]]
+    assert json.loads((run_dir / "config.json").read_text())["state"]["done"] == 2
     assert c.start_episode(-1) is True
     first.reference = c.request_deterministic_action("0.05_1.05")
 
@@ -509,13 +573,15 @@ def test_entity_bomb_is_refused(first):
     assert c.start_episode(-1) is True  # still answering
 
 
-def test_second_server_restores_with_token(first, launched, run_dir):
+def test_second_server_restores_with_token(first, launched, base, run_dir):
     reference = getattr(first, "reference", None)
     if reference is None:
         pytest.skip("needs test_served_episodes_string_and_voltage_modes")
-    # The second server's run folder gets the first one's checkpoint.
-    shutil.copytree(run_dir / "checkpoints", run_dir / "second" / "checkpoints")
     second = launched["second"].ready()
+    manifest = (base / "second" / "config.json").read_text()
+    assert "s3cret" not in manifest  # the token is never stored
+    # The second server's run folder gets the first one's checkpoint.
+    shutil.copytree(run_dir / "checkpoints", base / "second" / "checkpoints")
     with pytest.raises(xmlrpc.client.ProtocolError) as info:
         second.client().init(2)
     assert info.value.errcode == 401
@@ -539,7 +605,7 @@ def test_bad_options_exit_2(tmp_path):
     procs = [  # concurrently: each pays the interpreter and jax import
         subprocess.Popen(
             [sys.executable, "-m", "agents.serve", "--port", "0", "--run-dir",
-             str(tmp_path), *args],
+             str(tmp_path / "run"), *args],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             env=env_without_token(),
         )

@@ -10,7 +10,7 @@ from experiments import simulate
 def test_simulate_reports_every_body_and_their_sum(tmp_path, capsys):
     out = tmp_path / "flow.json"
     simulate.main(["--preset", "published_code", "--cells-per-d", "8", "--domain",
-                   "8x4", "--t-end", "1.5", "--average-from", "0.5", "--eps1", "-2",
+                   "8x4", "--t-end", "1.5", "--t-average", "1.0", "--eps1", "-2",
                    "--eps2", "2", "--no-progress", "--json", str(out)])
     result = json.loads(out.read_text())
     printed = capsys.readouterr().out

@@ -1,6 +1,7 @@
-"""The static sweep on a tiny grid: tables, summary, and resuming after a kill."""
+"""The static sweep on a tiny grid: tables, summary, and ``--resume`` after a kill."""
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -29,6 +30,8 @@ ARGS = [
     "--no-progress",
     "--no-plot",
 ]
+#: What ARGS refers to (the default run folder's name, the manifest's command).
+COMMAND = "experiments.static_sweep"
 
 
 def table(path):
@@ -46,7 +49,7 @@ def cache(tmp_path, monkeypatch):
 
 def test_resumed_sweep_gives_the_same_table(tmp_path, cache, monkeypatch):
     whole = tmp_path / "whole"
-    summary = static_sweep.main(ARGS + ["--out", str(whole)])
+    summary = static_sweep.main(ARGS + ["--run-dir", str(whole)])
     full = table(whole / "table.csv")
     assert full.shape == (9, 12)  # 8 of the main cylinder's, 4 of the other bodies'
     with open(whole / "table.csv") as f:
@@ -56,6 +59,13 @@ def test_resumed_sweep_gives_the_same_table(tmp_path, cache, monkeypatch):
             r["cd_mean"] + r["cd_control1"] + r["cd_control2"], abs=1e-5
         )
     assert any(abs(r["cd_control1"]) > 1e-3 for r in rows)
+    manifest = json.loads((whole / "config.json").read_text())
+    assert manifest["command"] == COMMAND
+    assert manifest["state"]["status"] == "finished"
+    assert manifest["state"]["done"] == manifest["state"]["total"] == 9
+    # the keys the notebooks and gradient_control read beside the protocol's
+    for key in ("flow", "n", "eps_max", "t_start", "t_settle", "t_average"):
+        assert key in manifest, key
 
     resumed = tmp_path / "resumed"
     real_append = static_sweep.append_rows
@@ -69,13 +79,19 @@ def test_resumed_sweep_gives_the_same_table(tmp_path, cache, monkeypatch):
 
     monkeypatch.setattr(static_sweep, "append_rows", killed_after_first_batch)
     with pytest.raises(KeyboardInterrupt):
-        static_sweep.main(ARGS + ["--out", str(resumed)])
+        static_sweep.main(ARGS + ["--run-dir", str(resumed)])
     assert table(resumed / "table.csv").shape == (4, 12)
+    state = json.loads((resumed / "config.json").read_text())["state"]
+    assert (state["status"], state["done"], state["files"]) == (
+        "failed", 4, ["table.csv"])
     monkeypatch.setattr(static_sweep, "append_rows", real_append)
-    again = static_sweep.main(ARGS + ["--out", str(resumed)])
+    # only --resume: the stored options
+    again = static_sweep.main(["--resume", str(resumed), "--no-progress"])
     assert again["points_this_run"] == 5  # the finished four were not redone
     np.testing.assert_allclose(table(resumed / "table.csv"), full, rtol=1e-6, atol=1e-7)
     assert again["cd0"] == pytest.approx(summary["cd0"], rel=1e-6)
+    assert json.loads((resumed / "config.json").read_text())["state"]["status"] == (
+        "finished")
 
 
 def test_summary_from_a_known_table():
@@ -100,24 +116,42 @@ def test_summary_from_a_known_table():
     assert s["eta_curve"]["eta"][1] == pytest.approx(1.0 - friction)
 
 
-def test_another_configuration_in_the_same_folder_is_refused(tmp_path, cache):
-    static_sweep.main(ARGS + ["--out", str(tmp_path / "s"), "--n", "1"])
-    with pytest.raises(SystemExit, match="another configuration"):
-        static_sweep.main(ARGS + ["--out", str(tmp_path / "s"), "--n", "3"])
+def test_a_used_folder_is_refused_and_another_configuration_is_not_resumed(
+    tmp_path, cache, capsys
+):
+    static_sweep.main(ARGS + ["--run-dir", str(tmp_path / "s"), "--n", "1"])
+    before = (tmp_path / "s" / "table.csv").read_bytes()
+    with pytest.raises(SystemExit) as err:
+        static_sweep.main(ARGS + ["--run-dir", str(tmp_path / "s"), "--n", "3"])
+    assert err.value.code == 2
+    assert "use --resume" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
+        static_sweep.main(["--resume", str(tmp_path / "s"), "--n", "3"])
+    assert err.value.code == 2
+    assert "--n is 1 in the run folder but 3 here" in capsys.readouterr().err
+    assert (tmp_path / "s" / "table.csv").read_bytes() == before
 
 
-def test_same_sweep_tolerates_fields_added_at_their_defaults():
+def test_same_flow_tolerates_fields_added_at_their_defaults():
     from jaxflow.config import paper
 
-    current = {"flow": paper().to_dict(), "n": 13}
-    older = {
-        "flow": {k: v for k, v in paper().to_dict().items() if k != "projections"},
-        "n": 13,
-    }
-    assert static_sweep.same_sweep(older, current)
-    assert not static_sweep.same_sweep({**older, "n": 11}, current)
-    changed = {"flow": {**paper().to_dict(), "re": 400.0}, "n": 13}
-    assert not static_sweep.same_sweep(changed, current)
-    # a folder from before the scheme version was recorded holds scheme-1 rows
-    assert not static_sweep.same_sweep(older, {**current, "scheme": 2})
-    assert static_sweep.same_sweep({**older, "scheme": 2}, {**current, "scheme": 2})
+    current = paper().to_dict()
+    older = {k: v for k, v in paper().to_dict().items() if k != "projections"}
+    assert static_sweep.same_flow(older, current)
+    assert not static_sweep.same_flow({**older, "projections": 1}, current)
+    assert not static_sweep.same_flow({**current, "re": 400.0}, current)
+
+
+def test_the_sweep_is_the_reference_of_the_same_flow(tmp_path, cache):
+    """``flow_control.sweep_reference`` reads the folder: its manifest's ``flow`` and
+    the summary."""
+    from experiments.flow_control import sweep_reference
+
+    folder = tmp_path / "s"
+    summary = static_sweep.main(ARGS + ["--run-dir", str(folder), "--n", "1"])
+    args = static_sweep.build_parser().parse_args(ARGS + ["--n", "1"])
+    flow = static_sweep.build_settings(args).flow_config()
+    ref = sweep_reference(flow, folder)
+    assert ref["cd0"] == pytest.approx(summary["cd0"])
+    with pytest.raises(ValueError, match="flow differs"):
+        sweep_reference(flow.replace(re=400.0), folder)

@@ -85,7 +85,7 @@ def lockstep_server(tmp_path_factory):
         "0.2",
         "--watchdog-s",
         "30",
-        "--noise-std",
+        "--sensor-noise",
         "0.1",
         "--log",
         str(log),
@@ -801,6 +801,27 @@ def test_stop_interrupts_a_waiting_step():
         (["--backend", "lattice"], "backend"),
         (["--drive-agent", "http://127.0.0.1:1/"], "episodes"),
         (["--drive-agent", "ftp://x/", "--episodes", "1"], "http"),
+        # the convention's names: the old ones are gone
+        (["--noise-std", "0.1"], "unrecognized arguments: --noise-std"),
+        (["--cfd-cells-per-d", "24"], "unrecognized arguments"),
+        (["--drive-agent", "http://127.0.0.1:1/", "--episodes", "1",
+          "--resume-from", "2"], "unrecognized arguments: --resume-from"),
+        (["--backend", "cfd", "--cells-per-d", "4"], "--cells-per-d 4"),
+        (["--preset", "lattice"], "invalid choice"),
+        (["--sensor-noise", "-1"], "--sensor-noise must be"),
+        # drive-mode options without --drive-agent
+        (["--episodes", "3"], "--episodes: options of the drive mode"),
+        (["--json", "x.json"], "--json: options of the drive mode"),
+        (["--drive-agent", "http://127.0.0.1:1/", "--episodes", "1",
+          "--eval-every", "0"], "--eval-every must be >= 1"),
+        (["--drive-agent", "http://127.0.0.1:1/", "--episodes", "1",
+          "--restore", "-2"], "--restore must be"),
+        # output files, before anything starts
+        (["--log", "/no/such/folder/events.jsonl"], "does not exist"),
+        (["--log", "/"], "is a directory"),
+        (["--log", ""], "--log: an empty path"),
+        (["--drive-agent", "http://127.0.0.1:1/", "--episodes", "1",
+          "--json", "/"], "is a directory"),
     ],
 )
 def test_bad_options_exit_2(args, words):
@@ -814,6 +835,31 @@ def test_bad_options_exit_2(args, words):
     )
     assert done.returncode == 2, done.stderr
     assert words in done.stderr and done.stdout == ""
+
+
+def test_help_shows_defaults_and_the_cfd_presets_are_the_flows():
+    from jaxflow.envs.cylinders import PRESETS
+
+    assert te.CFD_PRESETS == PRESETS
+    text = " ".join(te._parser().format_help().split())
+    for words in ("(default: 40.0)", "{paper,published_code}", "--sensor-noise",
+                  "--cells-per-d", "--restore K", "(default: voltage)"):
+        assert words in text, words
+
+
+def test_log_and_json_of_the_drive_mode(fake_agent, tmp_path):
+    log, out = tmp_path / "lab.jsonl", tmp_path / "episodes.json"
+    log.write_text('{"event": "earlier"}\n')
+    args = ["--drive-agent", fake_agent.url, "--episodes", "1", "--lockstep",
+            "--tow-s", "1", "--still-s", "0.5", "--updates", "3", "--log", str(log),
+            "--json", str(out), "--no-progress"]
+    done = subprocess.run(_command(*args), cwd=ROOT, env=_env(), capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == ""  # --no-progress: no line per episode
+    assert [r["kind"] for r in json.loads(out.read_text())] == ["train"]
+    events = read_log(log)
+    assert events[0] == {"event": "earlier"} and len(events) > 1  # appended
 
 
 def test_token_is_required_when_given(tmp_path):
@@ -1145,7 +1191,7 @@ def test_cfd_backend_wraps_the_flow_environment(monkeypatch):
 def test_cfd_backend_tow():
     # 24 cells per D: the paper preset's developed wake is usually cached already.
     args = ["--backend", "cfd", "--lockstep", "--tow-s", "1", "--still-s", "0.5"]
-    with emulator(*args, "--noise-std", "0", startup_s=900) as url:
+    with emulator(*args, "--sensor-noise", "0", startup_s=900) as url:
         proxy = rpc.connect(url, timeout=600)
         assert proxy.tank.info()["eps_max"] == pytest.approx(5.0)
         proxy.tank.start_episode()

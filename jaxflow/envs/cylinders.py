@@ -358,6 +358,8 @@ def prepare_wake(task: CylinderTask, *, progress: bool = True, directory=None):
         progress=progress,
         directory=directory,
         with_history=True,
+        desc=f"{task.flow.name} Re={task.flow.re:g}: developed wake (computed once, "
+        "cached)",
     )
     f = history.total if task.force == "total" else history.pressure
     coeffs = 2.0 * np.asarray(f[-task.steps_per_action :, 0]).mean(axis=0)

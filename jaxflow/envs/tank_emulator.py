@@ -947,26 +947,59 @@ def drive_agent(
 
 # -- command line --------------------------------------------------------------------
 
+#: The coarsest grid of the cfd backend: a control cylinder (d = D/8) spans one cell
+#: (the experiments' ``--cells-per-d`` floor).
+MIN_CELLS_PER_D = 8
+#: The cfd backend's presets: ``jaxflow.envs.cylinders.PRESETS``, written here so
+#: that the surrogate path never imports JAX (a test holds them equal).
+CFD_PRESETS = ("paper", "published_code")
+#: Options of the drive mode only (refused without ``--drive-agent``).
+DRIVE_ONLY = ("episodes", "calibration", "restore", "eval_every", "json")
+
+
+class _HelpFormatter(
+    argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter
+):
+    """The description as written, and every set default (unless the help says it)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (
+            "default" in text
+            or action.default is None
+            or action.default is argparse.SUPPRESS
+            or action.default is False
+        ):
+            return text
+        return super()._get_help_string(action)
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m jaxflow.envs.tank_emulator",
         description=(
-            "Emulate the paper's towing tank: serve protocol T (default), or drive a "
-            "protocol A agent server as the lab client does (--drive-agent URL). See "
-            "shared/TANK_PROTOCOL.md."
+            "Emulate the paper's towing tank: serve protocol T (default), or drive\n"
+            "a protocol A agent server as the lab client does (--drive-agent URL).\n"
+            "See shared/TANK_PROTOCOL.md.\n\n"
+            "    python -m jaxflow.envs.tank_emulator --port 8100 --speedup 20\n"
+            "    python -m jaxflow.envs.tank_emulator --lockstep \\\n"
+            "        --drive-agent http://127.0.0.1:8000/ --episodes 3\n\n"
+            "The emulator writes no run folder: --log PATH appends its JSON-lines\n"
+            "events to PATH (its folder must exist); the drive mode prints one\n"
+            "JSON line per episode (--no-progress: none), --json PATH writes them."
         ),
+        formatter_class=_HelpFormatter,
     )
     p.add_argument(
         "--host",
         default="127.0.0.1",
-        help="address to bind (default 127.0.0.1; others need --token)",
+        help="address to bind (others than loopback need --token)",
     )
     p.add_argument(
         "--port",
         type=int,
         default=8001,
-        help="port (default 8001, beside protocol A's 8000; 0: pick a free one)",
+        help="port (beside protocol A's 8000; 0: pick a free one)",
     )
     p.add_argument(
         "--token",
@@ -977,8 +1010,8 @@ def _parser() -> argparse.ArgumentParser:
         "--speedup",
         type=float,
         default=1.0,
-        help="tank time runs S times faster than wall time (default 1); with "
-        "--lockstep it scales only the carriage return",
+        help="tank time runs S times faster than wall time; with --lockstep it "
+        "scales only the carriage return",
     )
     p.add_argument(
         "--lockstep",
@@ -990,8 +1023,8 @@ def _parser() -> argparse.ArgumentParser:
         "--watchdog-s",
         type=float,
         default=2.0,
-        help="with --lockstep: wall seconds of silence before the "
-        "watchdog stops the motors (default 2)",
+        help="with --lockstep: wall seconds of silence before the watchdog stops "
+        "the motors",
     )
     p.add_argument(
         "--reset-s",
@@ -1003,42 +1036,48 @@ def _parser() -> argparse.ArgumentParser:
         "--tow-s",
         type=float,
         default=40.0,
-        help="whole tow, still part included, tank seconds (default 40)",
+        help="whole tow, still part included, tank seconds",
     )
     p.add_argument(
         "--still-s",
         type=float,
         default=4.0,
-        help="cylinders held still at the start, tank seconds (default 4)",
+        help="cylinders held still at the start, tank seconds",
     )
     p.add_argument("--seed", type=int, default=0, help="surrogate seed (default 0)")
     p.add_argument(
-        "--noise-std",
+        "--sensor-noise",
         type=float,
         default=DEFAULT_NOISE_STD,
-        help="std of the 10 Hz averages' noise (default 0.3; the published Kalman "
-        "filter's R = 11 is 3.32)",
+        help="std of the 10 Hz averages' noise (the published Kalman filter's "
+        "R = 11 is 3.32)",
     )
     p.add_argument(
         "--backend",
         choices=("surrogate", "cfd"),
         default="surrogate",
-        help="physics: the fast surrogate (default) or the CFD environment (slow, "
-        "imports JAX; use with --lockstep)",
+        help="physics: the fast surrogate or the CFD environment (slow, imports "
+        "JAX; use with --lockstep)",
     )
     p.add_argument(
-        "--cfd-preset",
-        choices=("paper", "published_code"),
+        "--preset",
+        choices=CFD_PRESETS,
         default="paper",
-        help="flow preset of the cfd backend (default paper)",
+        help="flow preset of the cfd backend",
     )
     p.add_argument(
-        "--cfd-cells-per-d",
+        "--cells-per-d",
         type=int,
         default=24,
-        help="grid resolution of the cfd backend (default 24)",
+        metavar="N",
+        help=f"grid resolution of the cfd backend (>= {MIN_CELLS_PER_D})",
     )
-    p.add_argument("--log", default=None, help="JSON-lines event log file")
+    p.add_argument(
+        "--log",
+        default=None,
+        metavar="PATH",
+        help="JSON-lines event log, appended to (its folder must exist)",
+    )
     p.add_argument("--log-steps", action="store_true", help="log every tank.step too")
     a = p.add_argument_group("protocol A (drive an agent server)")
     a.add_argument(
@@ -1052,8 +1091,8 @@ def _parser() -> argparse.ArgumentParser:
         "--mode",
         choices=("voltage", "string"),
         default="voltage",
-        help="payload: 6n raw volts (the tank client, default) or 'Cl_Cd' strings "
-        "(the simulation client)",
+        help="payload: 6n raw volts (the tank client) or 'Cl_Cd' strings (the "
+        "simulation client)",
     )
     a.add_argument(
         "--calibration",
@@ -1061,25 +1100,39 @@ def _parser() -> argparse.ArgumentParser:
         help="6x6 calibration matrix file (default: the example one)",
     )
     a.add_argument(
-        "--updates", type=int, default=1000, help="train(N) per episode (1000)"
+        "--updates", type=int, default=1000, help="train(N) per episode"
     )
     a.add_argument(
         "--eval-every",
         type=int,
-        default=0,
-        help="a deterministic episode every K training episodes (0: never)",
+        default=None,
+        metavar="K",
+        help="a deterministic episode every K training episodes (default: none)",
     )
     a.add_argument(
-        "--resume-from",
+        "--restore",
         type=int,
         default=None,
-        help="init(k): restore the agent's checkpoint k instead of init(-1)",
+        metavar="K",
+        help="start with init(K): the agent restores its checkpoint K (default: "
+        "init(-1), a fresh agent)",
     )
     a.add_argument(
         "--timeout",
         type=float,
         default=600.0,
-        help="seconds to wait for any one agent call (default 600)",
+        help="seconds to wait for any one agent call",
+    )
+    a.add_argument(
+        "--json",
+        default=None,
+        metavar="PATH",
+        help="also write the episodes' results to PATH",
+    )
+    a.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no JSON line per episode on stdout",
     )
     return p
 
@@ -1094,17 +1147,45 @@ def _facts_from(args, p) -> TankFacts:
         p.error(f"--still-s, --tow-s, --reset-s: {err}")
 
 
+def _check_file(p, flag: str, path) -> None:
+    """An output file: not a folder, in an existing writable folder."""
+    if path is None:
+        return
+    if not str(path).strip():
+        p.error(f"{flag}: an empty path")
+    path = os.path.abspath(path)
+    folder = os.path.dirname(path)
+    if os.path.isdir(path):
+        p.error(f"{flag} {path} is a directory; give a file name")
+    if not os.path.isdir(folder):
+        p.error(f"{flag} {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK) or (
+        os.path.exists(path) and not os.access(path, os.W_OK)
+    ):
+        p.error(f"{flag} {path} is not writable")
+
+
 def _check_options(args, p) -> None:
     for name in ("speedup", "watchdog_s", "timeout"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
             p.error(f"--{name.replace('_', '-')} must be a finite number > 0, got {v}")
-    if not (math.isfinite(args.noise_std) and args.noise_std >= 0):
-        p.error(f"--noise-std must be a finite number >= 0, got {args.noise_std}")
+    if not (math.isfinite(args.sensor_noise) and args.sensor_noise >= 0):
+        p.error(f"--sensor-noise must be a finite number >= 0, got {args.sensor_noise}")
     if not 0 <= args.port <= 65535:
         p.error(f"--port must be in 0..65535, got {args.port}")
-    if args.cfd_cells_per_d < 1:
-        p.error(f"--cfd-cells-per-d must be >= 1, got {args.cfd_cells_per_d}")
+    if args.cells_per_d < MIN_CELLS_PER_D:
+        p.error(
+            f"--cells-per-d {args.cells_per_d}: fewer than {MIN_CELLS_PER_D} cells "
+            "per D do not resolve the control cylinders (d = D/8)"
+        )
+    if args.drive_agent is None:
+        given = [n for n in DRIVE_ONLY if getattr(args, n) is not None]
+        if given:
+            flags = ", ".join("--" + n.replace("_", "-") for n in given)
+            p.error(f"{flags}: options of the drive mode; give --drive-agent URL")
+    _check_file(p, "--log", args.log)
+    _check_file(p, "--json", args.json)
 
 
 def _main_serve(args, p) -> int:
@@ -1120,9 +1201,9 @@ def _main_serve(args, p) -> int:
             backend = CfdBackend(
                 facts,
                 args.seed,
-                noise_std=args.noise_std,
-                preset=args.cfd_preset,
-                cells_per_d=args.cfd_cells_per_d,
+                noise_std=args.sensor_noise,
+                preset=args.preset,
+                cells_per_d=args.cells_per_d,
             )
         except ValueError as err:
             p.error(f"--backend cfd: {err}")
@@ -1132,7 +1213,7 @@ def _main_serve(args, p) -> int:
         facts,
         backend,
         seed=args.seed,
-        noise_std=args.noise_std,
+        noise_std=args.sensor_noise,
         speedup=args.speedup,
         lockstep=args.lockstep,
         watchdog_s=args.watchdog_s,
@@ -1177,8 +1258,12 @@ def _main_serve(args, p) -> int:
 def _main_drive(args, p) -> int:
     if args.episodes is None or args.episodes < 1:
         p.error("--drive-agent needs --episodes N (N >= 1)")
-    if args.updates < 0 or args.eval_every < 0:
-        p.error("--updates and --eval-every must be >= 0")
+    if args.updates < 0:
+        p.error(f"--updates must be >= 0, got {args.updates}")
+    if args.eval_every is not None and args.eval_every < 1:
+        p.error(f"--eval-every must be >= 1, got {args.eval_every}")
+    if args.restore is not None and args.restore < 0:
+        p.error(f"--restore must be a checkpoint number >= 0, got {args.restore}")
     facts = _facts_from(args, p)
     cal = None
     if args.calibration is not None:
@@ -1193,22 +1278,23 @@ def _main_drive(args, p) -> int:
         p.error(f"--drive-agent: {err}")
 
     def show(result):
-        print(json.dumps(result), flush=True)
+        if not args.no_progress:
+            print(json.dumps(result), flush=True)
 
     try:
-        drive_agent(
+        results = drive_agent(
             args.drive_agent,
             args.episodes,
             mode=args.mode,
             calibration=cal,
             updates=args.updates,
-            eval_every=args.eval_every,
+            eval_every=args.eval_every or 0,
             speedup=args.speedup,
             lockstep=args.lockstep,
             facts=facts,
             seed=args.seed,
-            noise_std=args.noise_std,
-            resume_from=args.resume_from,
+            noise_std=args.sensor_noise,
+            resume_from=args.restore,
             token=token,
             timeout=args.timeout,
             log=args.log,
@@ -1219,6 +1305,11 @@ def _main_drive(args, p) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    if args.json is not None:
+        tmp = f"{args.json}.tmp-{os.getpid()}"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(results, f, indent=2)
+        os.replace(tmp, args.json)
     return 0
 
 

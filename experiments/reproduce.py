@@ -1,0 +1,638 @@
+"""The paper's simulated study, regenerated from run folders: RESULTS.md's tables.
+
+    python -m experiments.reproduce --run-dir runs/reproduce            # everything
+    python -m experiments.reproduce --resume runs/reproduce             # after a stop
+    python -m experiments.reproduce --small --run-dir runs/repro-small  # minutes
+    python -m experiments.reproduce --resume runs/reproduce --into RESULTS.md
+    python -m experiments.reproduce --only main-paper --run-dir runs/main-paper
+
+Each study (``--list`` names them) is one or more runs of the project's own commands
+(``experiments.static_sweep``, ``experiments.drag_reduction``, ...), each in its own run
+folder ``DIR/<study>/<part>`` under the one run protocol. They run one after another; a
+part whose manifest says finished is skipped, an unfinished one is continued with
+``--resume``, so a ``kill -9`` at any point followed by ``--resume DIR`` continues where
+it was. One bar counts the parts; each part shows its own progress.
+
+At the end (and after every study) ``DIR/RESULTS.generated.md`` holds one block per
+finished study, framed as ``<!-- reproduce: NAME -->`` ...
+``<!-- /reproduce: NAME -->``: its tables, the command that reproduces it alone, the
+machine and the wall time.
+``--into RESULTS.md`` replaces the blocks of the same names in that file and leaves the
+prose around them alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import io
+import os
+import pathlib
+import platform
+import re
+import sys
+import time
+from collections.abc import Callable
+
+from experiments import cli, runs
+from experiments.settings import SettingsError
+
+COMMAND = "experiments.reproduce"
+GENERATED = "RESULTS.generated.md"
+BLOCK = re.compile(
+    r"<!-- reproduce: (?P<name>[\w.-]+) -->\n.*?<!-- /reproduce: (?P=name) -->",
+    re.S,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Part:
+    """One run of one command: ``python -m <module> <argv> --run-dir DIR/<name>``."""
+
+    name: str
+    module: str
+    argv: tuple[str, ...]
+
+    def command_line(self, folder) -> str:
+        return " ".join(
+            ["python -m", self.module, *self.argv, "--run-dir", str(folder)]
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A named study: its parts (given ``small`` and the study folder) and the
+    markdown of its tables (given the study folder and its parts)."""
+
+    name: str
+    what: str
+    parts: Callable[[bool, pathlib.Path], list[Part]]
+    tables: Callable[[pathlib.Path, list[Part]], str]
+
+
+# -- sizes -----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Size:
+    """The studies' sizes: the paper's, or a tiny one for CI (``--small``)."""
+
+    seeds: int
+    episodes: int
+    sweep_n: int
+    flow: tuple[str, ...]  # flow options given to every flow command
+    episode: tuple[str, ...]  # the learning commands' episode and agent size
+    sweep_window: tuple[str, ...]
+    pendulum: tuple[str, ...]
+
+
+PAPER = Size(
+    seeds=5,
+    episodes=10,
+    sweep_n=13,
+    flow=(),
+    episode=(),
+    sweep_window=(),
+    pendulum=("--episodes", "30", "--protocol", "episodic"),
+)
+#: 8 cells per D, episodes of 6 D/U (50 actions), a small agent; 3 x 3 sweeps of
+#: 1 + 1 D/U; two Pendulum episodes.
+SMALL = Size(
+    seeds=2,
+    episodes=2,
+    sweep_n=3,
+    flow=("--cells-per-d", "8"),
+    episode=(
+        "--t-end",
+        "86",
+        "--updates",
+        "20",
+        "--batch",
+        "64",
+        "--hidden",
+        "32",
+        "32",
+    ),
+    sweep_window=("--t-settle", "1", "--t-average", "1"),
+    pendulum=(
+        "--episodes",
+        "2",
+        "--protocol",
+        "episodic",
+        "--updates",
+        "20",
+        "--batch",
+        "64",
+        "--hidden",
+        "32",
+        "32",
+    ),
+)
+
+
+def size(small: bool) -> Size:
+    return SMALL if small else PAPER
+
+
+# -- markdown helpers ------------------------------------------------------------------
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    out = io.StringIO()
+    out.write("| " + " | ".join(header) + " |\n")
+    out.write("|" + "---|" * len(header) + "\n")
+    for r in rows:
+        out.write("| " + " | ".join(_cell(v) for v in r) + " |\n")
+    return out.getvalue()
+
+
+def _cell(v) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        if v != v:  # NaN
+            return "–"
+        return f"{v:.3f}".replace("-", "−")
+    return str(v)
+
+
+def _summary(folder: pathlib.Path) -> dict:
+    return runs.read_json(folder / "summary.json", what="summary")
+
+
+# -- the studies' tables ---------------------------------------------------------------
+
+
+def sweep_parts(preset: str):
+    def parts(small, _folder):
+        s = size(small)
+        return [
+            Part(
+                "sweep",
+                "experiments.static_sweep",
+                ("--preset", preset, "--n", str(s.sweep_n), *s.flow, *s.sweep_window),
+            )
+        ]
+
+    return parts
+
+
+def sweep_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    s = _summary(folder / parts[0].name)
+    best = s["best"]
+    rows = [
+        ["Cd0 (ε = 0)", s["cd0"]],
+        [f"Cd* (best point, ε1 = {best['eps1']:g}, ε2 = {best['eps2']:g})", best["cd"]],
+        ["Cl at the best point", best.get("cl")],
+        ["points with negative drag", s.get("negative_drag_points")],
+    ]
+    if s.get("eta_max"):
+        e = s["eta_max"]
+        rows.append([f"η max along ε2 = −ε1 (at ε2 = {e['eps2']:g})", e["eta"]])
+    text = _table(["quantity", "value"], rows)
+    curve = s.get("eta_curve") or {}
+    if curve.get("eps2"):
+        text += "\nAlong ε2 = −ε1 (C_f = " + f"{s.get('c_f', float('nan')):.4f}):\n\n"
+        text += _table(
+            ["ε2 = −ε1", "Cd", "η"],
+            [
+                [f"{e:g}", cd, eta]
+                for e, cd, eta in zip(
+                    curve["eps2"], curve["cd"], curve["eta"], strict=True
+                )
+            ],
+        )
+    return text
+
+
+def main_parts(preset: str):
+    def parts(small, folder):
+        s = size(small)
+        sweep = folder.parent / f"sweep-{preset}" / "sweep"
+        argv = [
+            "--preset",
+            preset,
+            "--seeds",
+            str(s.seeds),
+            "--episodes",
+            str(s.episodes),
+            "--eval-every",
+            "1",
+            *s.flow,
+            *s.episode,
+        ]
+        if (sweep / "summary.json").is_file():
+            argv += ["--reference", str(sweep)]
+        return [Part("td3", "experiments.drag_reduction", tuple(argv))]
+
+    return parts
+
+
+def _per_episode(summary: dict, key: str) -> list[list]:
+    values = summary.get(key) or []
+    return [[e + 1, *row] for e, row in enumerate(values)]
+
+
+def main_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    s = _summary(folder / parts[0].name)
+    n_seeds = len(s["final_cd_late_per_seed"])
+    header = ["episode", *(f"seed {k}" for k in range(n_seeds))]
+    ref = s.get("reference") or {}
+    text = ""
+    if ref:
+        text += (
+            f"Reference ({ref.get('source', 'static sweep')}): Cd0 "
+            f"{_cell(ref.get('cd0'))}, Cd* {_cell(ref.get('cd_star'))}; 95 % of the "
+            f"best reduction is Cd ≤ {_cell(ref.get('target_cd_95'))}.\n\n"
+        )
+    text += "Training episodes, late-window mean Cd (t ≥ t_start + 5):\n\n"
+    text += _table(header, _per_episode(s, "cd_late_mean"))
+    if s.get("eval_cd_late_mean"):
+        text += "\nDeterministic policy after each episode, late-window mean Cd:\n\n"
+        text += _table(header, _per_episode(s, "eval_cd_late_mean"))
+    if ref:
+        rows = [
+            ["training", *ref.get("first_episode_reaching_95", [])],
+            ["deterministic", *ref.get("first_eval_episode_reaching_95", [])],
+        ]
+        text += "\nFirst episode at 95 % of the best static reduction:\n\n"
+        text += _table(["", *(f"seed {k}" for k in range(n_seeds))], rows)
+    return text
+
+
+def power_parts(small, folder):
+    s = size(small)
+    sweep = folder.parent / "sweep-paper" / "sweep"
+    argv = [
+        "--preset",
+        "paper",
+        "--seeds",
+        str(s.seeds),
+        "--episodes",
+        str(s.episodes),
+        *s.flow,
+        *s.episode,
+    ]
+    if (sweep / "summary.json").is_file():
+        argv += ["--reference", str(sweep)]
+    return [Part("td3", "experiments.power_gain", tuple(argv))]
+
+
+def power_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    s = _summary(folder / parts[0].name)
+    n_seeds = len(s["final_cd_late_per_seed"])
+    text = "Late-window mean η per training episode:\n\n"
+    text += _table(
+        ["episode", *(f"seed {k}" for k in range(n_seeds))],
+        _per_episode(s, "eta_late_mean"),
+    )
+    static = s.get("static_eta_max")
+    if static:
+        text += f"\nBest static η along ε2 = −ε1: {_cell(static.get('eta'))}.\n"
+    return text
+
+
+def ablation_parts(small, folder):
+    s = size(small)
+    noise = "3.32"
+    common = (
+        "--preset",
+        "paper",
+        "--seeds",
+        str(s.seeds),
+        "--episodes",
+        str(s.episodes),
+        "--sensor-noise",
+        noise,
+        *s.flow,
+        *s.episode,
+    )
+    sweep = folder.parent / "sweep-paper" / "sweep"
+    ref = ("--reference", str(sweep)) if (sweep / "summary.json").is_file() else ()
+    return [
+        Part(f"case-{c}", "experiments.drag_reduction", ("--case", c, *common, *ref))
+        for c in ("I", "II", "III")
+    ]
+
+
+def ablation_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    rows = []
+    for part in parts:
+        s = _summary(folder / part.name)
+        late = s["cd_late_mean"]
+        means = [sum(r) / len(r) for r in late]
+        first = (s.get("reference") or {}).get("first_episode_reaching_95")
+        rows.append(
+            [
+                part.name.removeprefix("case-"),
+                *means,
+                ", ".join("–" if f is None else str(f) for f in first or []),
+            ]
+        )
+    n = max(len(r) for r in rows) - 2
+    return _table(
+        ["case", *(f"ep. {e + 1}" for e in range(n)), "first episode at 95 %"], rows
+    )
+
+
+def pendulum_parts(small, _folder):
+    s = size(small)
+    return [
+        Part(
+            "td3",
+            "experiments.td3_gymnax",
+            (
+                "--env",
+                "Pendulum-v1",
+                "--seeds",
+                str(s.seeds),
+                *s.pendulum,
+            ),
+        )
+    ]
+
+
+def pendulum_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    s = _summary(folder / parts[0].name)
+    final = s["final_eval_per_seed"]
+    text = _table(
+        ["", "mean ± std", *(f"seed {k}" for k in range(len(final)))],
+        [
+            [
+                "final deterministic return",
+                f"{s['final_eval_mean']:.1f} ± {s['final_eval_std']:.1f}".replace(
+                    "-", "−"
+                ),
+                *(f"{x:.1f}".replace("-", "−") for x in final),
+            ]
+        ],
+    )
+    return text
+
+
+STUDIES: dict[str, Study] = {
+    st.name: st
+    for st in (
+        Study(
+            "sweep-paper",
+            "the static map of Fig. 2 (13 × 13 at full size), preset paper",
+            sweep_parts("paper"),
+            sweep_tables,
+        ),
+        Study(
+            "sweep-published_code",
+            "the static map of Fig. 2 (13 × 13 at full size), preset published_code",
+            sweep_parts("published_code"),
+            sweep_tables,
+        ),
+        Study(
+            "main-paper", "the main job, preset paper", main_parts("paper"), main_tables
+        ),
+        Study(
+            "main-published_code",
+            "the main job, preset published_code",
+            main_parts("published_code"),
+            main_tables,
+        ),
+        Study("power-paper", "power gain, preset paper", power_parts, power_tables),
+        Study(
+            "ablation",
+            "cases I, II, III under sensor noise",
+            ablation_parts,
+            ablation_tables,
+        ),
+        Study("pendulum", "TD3 on gymnax Pendulum-v1", pendulum_parts, pendulum_tables),
+    )
+}
+
+
+# -- running ---------------------------------------------------------------------------
+
+
+def folder_status(folder: pathlib.Path) -> str:
+    """``new`` (absent or empty), ``finished``, or ``unfinished``."""
+    if not folder.exists() or not any(folder.iterdir()):
+        return "new"
+    manifest = runs.read_json(folder / runs.MANIFEST, what="manifest")
+    status = (manifest.get("state") or {}).get("status")
+    return "finished" if status == "finished" else "unfinished"
+
+
+def run_part(folder: pathlib.Path, part: Part, *, progress: bool) -> None:
+    """Run (or continue) one part; a part that fails stops the study with its line."""
+    status = folder_status(folder)
+    if status == "finished":
+        return
+    argv = [
+        *part.argv,
+        "--resume" if status == "unfinished" else "--run-dir",
+        str(folder),
+    ]
+    if not progress:
+        argv.append("--no-progress")
+    module = importlib.import_module(part.module)
+    try:
+        code = module.main(argv)
+    except SystemExit as stop:
+        code = stop.code
+    if code not in (0, None) and not isinstance(code, dict):
+        raise runs.RunError(
+            f"{part.module} {' '.join(argv)} stopped with status {code}"
+        )
+    if folder_status(folder) != "finished":
+        raise runs.RunError(f"{folder}: the run did not finish")
+
+
+def machine() -> str:
+    import jax
+
+    devices = ", ".join(sorted({d.platform for d in jax.devices()}))
+    return (
+        f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}, "
+        f"Python {platform.python_version()}, jax {jax.__version__} ({devices})"
+    )
+
+
+def block(
+    study: Study,
+    folder: pathlib.Path,
+    parts: list[Part],
+    wall: float,
+    small: bool,
+    run_dir: pathlib.Path,
+) -> str:
+    flags = " --small" if small else ""
+    body = study.tables(folder, parts)
+    return (
+        f"<!-- reproduce: {study.name} -->\n"
+        f"*{study.what}.* Regenerate alone: `python -m experiments.reproduce --only "
+        f"{study.name}{flags} --run-dir DIR`. Runs: "
+        + "; ".join(
+            f"`{p.command_line(f'DIR/{study.name}/{p.name}')}`".replace(
+                str(run_dir), "DIR"
+            )
+            for p in parts
+        )
+        + f". Machine: {machine()}. Wall time {wall / 60:.1f} min.\n\n"
+        f"{body.rstrip()}\n"
+        f"<!-- /reproduce: {study.name} -->"
+    )
+
+
+def replace_blocks(text: str, blocks: dict[str, str]) -> tuple[str, list[str]]:
+    """``text`` with each block of a name in ``blocks`` replaced; the names that had
+    no block there."""
+    seen = set()
+
+    def sub(m):
+        name = m.group("name")
+        if name in blocks:
+            seen.add(name)
+            return blocks[name]
+        return m.group(0)
+
+    return BLOCK.sub(sub, text), sorted(set(blocks) - seen)
+
+
+def read_blocks(text: str) -> dict[str, str]:
+    return {m.group("name"): m.group(0) for m in BLOCK.finditer(text)}
+
+
+# -- command line ----------------------------------------------------------------------
+
+
+def build_parser():
+    p = cli.make_parser("python -m experiments.reproduce", __doc__)
+    p.add_argument(
+        "--only",
+        nargs="+",
+        choices=sorted(STUDIES),
+        default=None,
+        metavar="NAME",
+        help=f"run these studies only (default: all; choices: {', '.join(STUDIES)})",
+    )
+    p.add_argument(
+        "--small",
+        action="store_true",
+        help="every study at a tiny size (minutes; for CI)",
+    )
+    p.add_argument(
+        "--into",
+        type=cli.path,
+        default=None,
+        metavar="RESULTS.md",
+        help="replace the blocks of the same names in this file",
+    )
+    p.add_argument("--list", action="store_true", help="list the studies and stop")
+    cli.add_run_arguments(p, run_dir_default="runs/reproduce-<time>")
+    return p
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceSettings:
+    only: tuple[str, ...]
+    small: bool
+
+    def to_dict(self):
+        return {"only": list(self.only), "small": self.small}
+
+
+def build_settings(args) -> ReproduceSettings:
+    return ReproduceSettings(tuple(args.only or STUDIES), bool(args.small))
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--list" in argv:
+        for st in STUDIES.values():
+            print(f"{st.name:24s} {st.what}")
+        return 0
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            COMMAND,
+            build=build_settings,
+            free=("into",),
+            outputs=("json", "into"),
+        )
+        if prep.args.into is not None and not prep.args.into.is_file():
+            raise runs.RunError(f"--into {prep.args.into}: no such file")
+        settings = prep.settings
+        run = prep.start(total=len(settings.only), unit="studies")
+        progress = not prep.args.no_progress
+        with run:
+            wall = dict(run.state.get("wall_s") or {})
+            done = list(run.state.get("studies_done") or [])
+            bar = None
+            if progress:
+                from tqdm.auto import tqdm
+
+                bar = tqdm(
+                    total=len(settings.only),
+                    desc="studies",
+                    unit="study",
+                    initial=len(done),
+                )
+            for name in settings.only:
+                study = STUDIES[name]
+                folder = run.path / name
+                parts = study.parts(settings.small, folder)
+                if bar is not None:
+                    bar.set_postfix_str(name)
+                t0 = time.perf_counter()
+                for part in parts:
+                    if folder_status(folder / part.name) != "finished":
+                        run_part(folder / part.name, part, progress=progress)
+                wall[name] = wall.get(name, 0.0) + time.perf_counter() - t0
+                if name not in done:
+                    done.append(name)
+                    if bar is not None:
+                        bar.update(1)
+                run.progress(len(done), studies_done=done, wall_s=wall)
+                write_generated(run.path, settings, wall)
+            if bar is not None:
+                bar.close()
+            text = write_generated(run.path, settings, wall)
+            if prep.args.into is not None:
+                merged, missing = replace_blocks(
+                    prep.args.into.read_text(), read_blocks(text)
+                )
+                runs.atomic_write_text(prep.args.into, merged)
+                if missing:
+                    print(
+                        f"{prep.args.into}: no block for {', '.join(missing)} "
+                        "(add the framed lines where they belong)"
+                    )
+            run.finish()
+        total = sum(wall.values())
+        print(
+            f"{len(done)} studies in {total / 60:.1f} min; blocks in "
+            f"{run.path / GENERATED}"
+        )
+        runs.write_output_json(prep.args.json, {"wall_s": wall, "studies": done})
+    return 0
+
+
+def write_generated(
+    run_dir: pathlib.Path, settings: ReproduceSettings, wall: dict
+) -> str:
+    blocks = []
+    for name in settings.only:
+        if name not in wall:
+            continue
+        study = STUDIES[name]
+        folder = run_dir / name
+        parts = study.parts(settings.small, folder)
+        blocks.append(block(study, folder, parts, wall[name], settings.small, run_dir))
+    text = "\n\n".join(blocks) + "\n"
+    runs.atomic_write_text(run_dir / GENERATED, text)
+    return text
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except SettingsError as err:  # pragma: no cover - main reports these itself
+        sys.exit(f"error: {err}")

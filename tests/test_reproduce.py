@@ -1,0 +1,101 @@
+"""experiments.reproduce: the studies at their small size, the blocks, the resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments import reproduce, runs
+
+
+def test_replace_blocks_leaves_the_prose_alone():
+    text = (
+        "intro, quoting 1.23\n"
+        "<!-- reproduce: a -->\nold a\n<!-- /reproduce: a -->\n"
+        "middle\n"
+        "<!-- reproduce: b -->\nold b\n<!-- /reproduce: b -->\n"
+        "end\n"
+    )
+    new = {
+        "a": "<!-- reproduce: a -->\nNEW\n<!-- /reproduce: a -->",
+        "c": "<!-- reproduce: c -->\nC\n<!-- /reproduce: c -->",
+    }
+    out, missing = reproduce.replace_blocks(text, new)
+    assert out == text.replace("old a", "NEW")
+    assert missing == ["c"]
+    assert reproduce.read_blocks(out)["a"] == new["a"]
+
+
+def test_folder_status(tmp_path):
+    assert reproduce.folder_status(tmp_path / "none") == "new"
+    (tmp_path / "empty").mkdir()
+    assert reproduce.folder_status(tmp_path / "empty") == "new"
+    run = runs.create(tmp_path / "r", "toy", settings={})
+    assert reproduce.folder_status(run.path) == "unfinished"
+    run.finish()
+    assert reproduce.folder_status(run.path) == "finished"
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "x").write_text("")
+    with pytest.raises(runs.RunError, match="manifest"):
+        reproduce.folder_status(tmp_path / "junk")
+
+
+def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsys):
+    """``--small`` of the sweep and the main job: one block each with its tables;
+    a resume of the finished study recomputes nothing; ``--into`` replaces the
+    blocks and keeps the prose."""
+    monkeypatch.setenv("JAXFLOW_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "repro"
+    only = ["--only", "sweep-paper", "main-paper"]
+    assert (
+        reproduce.main(["--small", *only, "--run-dir", str(out), "--no-progress"]) == 0
+    )
+    text = (out / reproduce.GENERATED).read_text()
+    blocks = reproduce.read_blocks(text)
+    assert set(blocks) == {"sweep-paper", "main-paper"}
+    assert "| Cd0 (ε = 0) |" in blocks["sweep-paper"]
+    main = blocks["main-paper"]
+    assert "| episode | seed 0 | seed 1 |" in main and "Deterministic policy" in main
+    summary = json.loads((out / "main-paper" / "td3" / "summary.json").read_text())
+    first = f"| 1 | {reproduce._cell(summary['cd_late_mean'][0][0])} |"
+    assert first in main  # the table is the run's numbers
+    manifest = json.loads((out / runs.MANIFEST).read_text())
+    assert manifest["state"]["status"] == "finished"
+    assert set(manifest["state"]["wall_s"]) == {"sweep-paper", "main-paper"}
+
+    def no_run(*a, **k):
+        raise AssertionError("a finished part ran again")
+
+    monkeypatch.setattr(reproduce, "run_part", no_run)
+    target = tmp_path / "RESULTS.md"
+    target.write_text(
+        "prose before\n<!-- reproduce: main-paper -->\nstale\n"
+        "<!-- /reproduce: main-paper -->\nprose after\n"
+    )
+    assert (
+        reproduce.main(
+            [
+                "--small",
+                *only,
+                "--resume",
+                str(out),
+                "--no-progress",
+                "--into",
+                str(target),
+            ]
+        )
+        == 0
+    )
+    merged = target.read_text()
+    assert merged.startswith("prose before\n") and merged.endswith("prose after\n")
+    assert "stale" not in merged and main in merged
+    assert "no block for sweep-paper" in capsys.readouterr().out
+
+
+def test_every_study_has_parts_at_both_sizes(tmp_path):
+    for study in reproduce.STUDIES.values():
+        for small in (False, True):
+            parts = study.parts(small, tmp_path / study.name)
+            assert parts and all(p.module.startswith("experiments.") for p in parts)
