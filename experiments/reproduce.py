@@ -23,6 +23,7 @@ prose around them alone.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import io
@@ -52,6 +53,9 @@ class Part:
     name: str
     module: str
     argv: tuple[str, ...]
+    #: the tank emulator's options, when the part drives one (started here on a free
+    #: port for the part, its address given as ``--tank``)
+    tank: tuple[str, ...] | None = None
 
     def command_line(self, folder) -> str:
         return " ".join(
@@ -370,6 +374,203 @@ def pendulum_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     return text
 
 
+def _sweep_of(folder: pathlib.Path, preset: str) -> tuple[str, ...]:
+    """``--reference`` to the study's sweep of ``preset``, once it exists."""
+    sweep = folder.parent / f"sweep-{preset}" / "sweep"
+    return ("--reference", str(sweep)) if (sweep / "summary.json").is_file() else ()
+
+
+def gradient_static_parts(small, folder):
+    s = size(small)
+    iterations = ("--iterations", "3" if small else "12")
+    window = s.sweep_window
+    return [
+        Part(
+            f"static-{preset}",
+            "experiments.gradient_control",
+            (
+                "static",
+                "--preset",
+                preset,
+                *iterations,
+                *s.flow,
+                *window,
+                *_sweep_of(folder, preset),
+            ),
+        )
+        for preset in ("paper", "published_code")
+    ]
+
+
+def gradient_static_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    rows = []
+    for part in parts:
+        s = _summary(folder / part.name)
+        sweep = s.get("sweep") or {}
+        best = sweep.get("best") or {}
+        rows.append(
+            [
+                part.name.removeprefix("static-"),
+                f"({s['point'][0]:+.2f}, {s['point'][1]:+.2f})",
+                s["cd"],
+                s["iterations"],
+                f"{s['solver_step_equivalents']:.0f}",
+                None if not best else f"({best['eps1']:+g}, {best['eps2']:+g})",
+                best.get("cd"),
+                sweep.get("solver_steps"),
+            ]
+        )
+    return _table(
+        [
+            "preset",
+            "gradient: point",
+            "Cd",
+            "iterations",
+            "solver-step equivalents",
+            "sweep: best point",
+            "Cd",
+            "solver steps",
+        ],
+        rows,
+    )
+
+
+def gradient_policy_parts(small, folder):
+    s = size(small)
+    seeds = {"published_code": 2 if small else 3, "paper": 1}
+    episodes = ("--episodes", "2") if small else ()
+    window = ("--window", "4") if small else ()
+    parts = []
+    for preset, n in seeds.items():
+        td3 = folder.parent / f"main-{preset}" / "td3"
+        compare = ("--td3", str(td3)) if (td3 / "summary.json").is_file() else ()
+        for seed in range(n):
+            parts.append(
+                Part(
+                    f"policy-{preset}-seed{seed}",
+                    "experiments.gradient_control",
+                    (
+                        "policy",
+                        "--preset",
+                        preset,
+                        "--seed",
+                        str(seed),
+                        *episodes,
+                        *window,
+                        *s.flow,
+                        *s.episode[:2],
+                        *_sweep_of(folder, preset),
+                        *compare,
+                    ),
+                )
+            )
+    return parts
+
+
+def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    rows = []
+    for part in parts:
+        s = _summary(folder / part.name)
+        td3 = s.get("td3") or {}
+        ref = s.get("reference") or {}
+        rows.append(
+            [
+                part.name.removeprefix("policy-"),
+                s["final_cd_late"],
+                s["best_cd_late"],
+                ref.get("cd_best"),
+                s.get("first_episode_at_95"),
+                None if s.get("wall_s_to_95") is None else f"{s['wall_s_to_95']:.0f}",
+                td3.get("first_episode_at_95"),
+            ]
+        )
+    return _table(
+        [
+            "preset, seed",
+            "final Cd",
+            "best Cd",
+            "best static Cd",
+            "first episode at 95 %",
+            "wall s to 95 %",
+            "TD3: first episode at 95 %",
+        ],
+        rows,
+    )
+
+
+EMULATOR_BANNER = "tank emulator listening on "
+
+
+@contextlib.contextmanager
+def emulator(options: tuple[str, ...], timeout: float = 120.0):
+    """``python -m jaxflow.envs.tank_emulator --port 0 OPTIONS`` for the part's
+    duration; yields its address."""
+    import selectors
+    import subprocess
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxflow.envs.tank_emulator", "--port", "0", *options],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        line = proc.stdout.readline() if sel.select(timeout) else ""
+        sel.close()
+        if not line.startswith(EMULATOR_BANNER):
+            raise runs.RunError(f"the tank emulator did not start ({line.strip()!r})")
+        yield line.split()[-1]
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()
+
+
+def tank_parts(small, _folder):
+    s = size(small)
+    learn = ("--seeds", str(s.seeds), "--episodes", "2" if small else "20")
+    if small:
+        learn += ("--updates", "20", "--batch", "64", "--hidden", "32", "32")
+    tank = ("--lockstep", "--sensor-noise", "1.0")
+    if small:
+        tank += ("--tow-s", "6", "--still-s", "1")
+    return [Part("study", "experiments.tank_study", learn, tank=tank)]
+
+
+def tank_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    study = runs.read_json(folder / parts[0].name / "study.json", what="study")
+    rows = []
+    for r in study["rows"]:
+        first = r.get("first_episode_reaching_95")
+        rows.append(
+            [
+                r["task"],
+                r["quantity"],
+                f"{r['first_mean']:.3f} ± {r['first_std']:.3f}".replace("-", "−"),
+                f"{r['last_mean']:.3f} ± {r['last_std']:.3f}".replace("-", "−"),
+                "–"
+                if not first
+                else ", ".join("–" if f is None else str(f) for f in first),
+            ]
+        )
+    return _table(
+        [
+            "task",
+            "quantity",
+            "first episode (mean ± std over seeds)",
+            "last episode",
+            "first episode at 95 %, per seed",
+        ],
+        rows,
+    )
+
+
 STUDIES: dict[str, Study] = {
     st.name: st
     for st in (
@@ -402,6 +603,24 @@ STUDIES: dict[str, Study] = {
             ablation_tables,
         ),
         Study("pendulum", "TD3 on gymnax Pendulum-v1", pendulum_parts, pendulum_tables),
+        Study(
+            "tank-emulator",
+            "the tank study (cases I–III, power) against the emulator in lockstep",
+            tank_parts,
+            tank_tables,
+        ),
+        Study(
+            "gradient-static",
+            "the static optimum by the solver's gradient, both presets",
+            gradient_static_parts,
+            gradient_static_tables,
+        ),
+        Study(
+            "gradient-policy",
+            "TD3's actor trained by truncated BPTT through the flow, against TD3",
+            gradient_policy_parts,
+            gradient_policy_tables,
+        ),
     )
 }
 
@@ -431,10 +650,13 @@ def run_part(folder: pathlib.Path, part: Part, *, progress: bool) -> None:
     if not progress:
         argv.append("--no-progress")
     module = importlib.import_module(part.module)
-    try:
-        code = module.main(argv)
-    except SystemExit as stop:
-        code = stop.code
+    with contextlib.ExitStack() as stack:
+        if part.tank is not None:
+            argv += ["--tank", stack.enter_context(emulator(part.tank))]
+        try:
+            code = module.main(argv)
+        except SystemExit as stop:
+            code = stop.code
     if code not in (0, None) and not isinstance(code, dict):
         raise runs.RunError(
             f"{part.module} {' '.join(argv)} stopped with status {code}"
@@ -530,15 +752,24 @@ def build_parser():
 
 @dataclasses.dataclass(frozen=True)
 class ReproduceSettings:
-    only: tuple[str, ...]
+    only: tuple[str, ...] | None  # None: every study (so a later study joins a resume)
     small: bool
 
     def to_dict(self):
-        return {"only": list(self.only), "small": self.small}
+        return {
+            "only": None if self.only is None else list(self.only),
+            "small": self.small,
+        }
+
+    @property
+    def studies(self) -> tuple[str, ...]:
+        return tuple(STUDIES) if self.only is None else self.only
 
 
 def build_settings(args) -> ReproduceSettings:
-    return ReproduceSettings(tuple(args.only or STUDIES), bool(args.small))
+    return ReproduceSettings(
+        None if args.only is None else tuple(args.only), bool(args.small)
+    )
 
 
 def main(argv=None) -> int:
@@ -560,7 +791,7 @@ def main(argv=None) -> int:
         if prep.args.into is not None and not prep.args.into.is_file():
             raise runs.RunError(f"--into {prep.args.into}: no such file")
         settings = prep.settings
-        run = prep.start(total=len(settings.only), unit="studies")
+        run = prep.start(total=len(settings.studies), unit="studies")
         progress = not prep.args.no_progress
         with run:
             wall = dict(run.state.get("wall_s") or {})
@@ -570,12 +801,12 @@ def main(argv=None) -> int:
                 from tqdm.auto import tqdm
 
                 bar = tqdm(
-                    total=len(settings.only),
+                    total=len(settings.studies),
                     desc="studies",
                     unit="study",
                     initial=len(done),
                 )
-            for name in settings.only:
+            for name in settings.studies:
                 study = STUDIES[name]
                 folder = run.path / name
                 parts = study.parts(settings.small, folder)
@@ -619,7 +850,7 @@ def write_generated(
     run_dir: pathlib.Path, settings: ReproduceSettings, wall: dict
 ) -> str:
     blocks = []
-    for name in settings.only:
+    for name in settings.studies:
         if name not in wall:
             continue
         study = STUDIES[name]

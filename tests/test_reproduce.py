@@ -42,19 +42,19 @@ def test_folder_status(tmp_path):
 
 
 def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsys):
-    """``--small`` of the sweep and the main job: one block each with its tables;
-    a resume of the finished study recomputes nothing; ``--into`` replaces the
-    blocks and keeps the prose."""
+    """``--small`` of every study: one block each with its tables; a resume of the
+    finished study recomputes nothing; ``--into`` replaces the blocks and keeps the
+    prose."""
     monkeypatch.setenv("JAXFLOW_CACHE", str(tmp_path / "cache"))
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "repro"
-    only = ["--only", "sweep-paper", "main-paper"]
+    only = []
     assert (
         reproduce.main(["--small", *only, "--run-dir", str(out), "--no-progress"]) == 0
     )
     text = (out / reproduce.GENERATED).read_text()
     blocks = reproduce.read_blocks(text)
-    assert set(blocks) == {"sweep-paper", "main-paper"}
+    assert set(blocks) == set(reproduce.STUDIES)
     assert "| Cd0 (ε = 0) |" in blocks["sweep-paper"]
     main = blocks["main-paper"]
     assert "| episode | seed 0 | seed 1 |" in main and "Deterministic policy" in main
@@ -63,7 +63,7 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     assert first in main  # the table is the run's numbers
     manifest = json.loads((out / runs.MANIFEST).read_text())
     assert manifest["state"]["status"] == "finished"
-    assert set(manifest["state"]["wall_s"]) == {"sweep-paper", "main-paper"}
+    assert set(manifest["state"]["wall_s"]) == set(reproduce.STUDIES)
 
     def no_run(*a, **k):
         raise AssertionError("a finished part ran again")
@@ -91,7 +91,12 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     merged = target.read_text()
     assert merged.startswith("prose before\n") and merged.endswith("prose after\n")
     assert "stale" not in merged and main in merged
-    assert "no block for sweep-paper" in capsys.readouterr().out
+    note = [
+        line
+        for line in capsys.readouterr().out.splitlines()
+        if line.startswith(f"{target}: no block for ")
+    ]
+    assert len(note) == 1 and "sweep-paper" in note[0] and "main-paper" not in note[0]
 
 
 def test_every_study_has_parts_at_both_sizes(tmp_path):
