@@ -88,18 +88,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
     """``--json`` and ``--no-progress``: a benchmark writes no run folder."""
-    g = parser.add_argument_group("output (a benchmark: no run folder)")
-    g.add_argument(
-        "--json",
-        type=cli.path,
-        default=None,
-        metavar="PATH",
-        help="also write the results to PATH",
-    )
-    g.add_argument(
-        "--no-progress",
-        action="store_true",
-        help="no progress lines (the timing rounds on stderr)",
+    cli.add_output_arguments(
+        parser,
+        kind="a benchmark",
+        progress_help="no progress lines (the timing rounds on stderr)",
     )
 
 

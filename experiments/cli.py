@@ -117,14 +117,48 @@ def path(text: str) -> pathlib.Path:
     return pathlib.Path(text)
 
 
-def positive_int(text: str) -> int:
+def _integer(text: str, minimum: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1."""
+    return _integer(text, 1)
+
+
+def nonnegative_int(text: str) -> int:
+    """An integer >= 0."""
+    return _integer(text, 0)
+
+
+def number(low: float, *, low_open: bool, high: float | None = None):
+    """A parser of finite numbers ``> low`` (``low_open``) or ``>= low``, and
+    ``<= high`` if given."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected a number, got {text!r}") from None
+        ok = math.isfinite(value) and (value > low if low_open else value >= low)
+        if high is not None:
+            ok = ok and value <= high
+        if not ok:
+            rng = f"> {low:g}" if low_open else f">= {low:g}"
+            if high is not None:
+                rng += f" and <= {high:g}"
+            raise argparse.ArgumentTypeError(
+                f"must be a finite number {rng}, got {text}")
+        return value
+
+    return parse
 
 
 # -- the convention's options ----------------------------------------------------------
@@ -154,6 +188,25 @@ def add_run_arguments(
             help="continue the run in DIR; options typed beside it must equal the "
             "stored ones",
         )
+    _add_json(g)
+    if progress:
+        _add_no_progress(g)
+
+
+def add_output_arguments(
+    p: argparse.ArgumentParser,
+    *,
+    kind: str = "a measurement",
+    progress_help: str = "no progress bars (logs, CI)",
+) -> None:
+    """``--json`` and ``--no-progress`` of a command that writes no run folder
+    (``kind``: a measurement, a benchmark), in their own group."""
+    g = p.add_argument_group(f"output ({kind}: no run folder)")
+    _add_json(g)
+    _add_no_progress(g, progress_help)
+
+
+def _add_json(g) -> None:
     g.add_argument(
         "--json",
         type=path,
@@ -161,10 +214,74 @@ def add_run_arguments(
         metavar="PATH",
         help="also write the results to PATH",
     )
-    if progress:
-        g.add_argument(
-            "--no-progress", action="store_true", help="no progress bars (logs, CI)"
+
+
+def _add_no_progress(g, text: str = "no progress bars (logs, CI)") -> None:
+    g.add_argument("--no-progress", action="store_true", help=text)
+
+
+def add_point_window_arguments(g) -> None:
+    """``--t-start``, ``--t-settle``, ``--t-average`` (80, 5, 10 D/U) of a study whose
+    every point starts from the developed wake (``static_sweep``, ``grid_study``)."""
+    g.add_argument(
+        "--t-start",
+        type=float,
+        default=80.0,
+        help="the developed wake every point starts from, D/U (cached)",
+    )
+    g.add_argument(
+        "--t-settle",
+        type=float,
+        default=5.0,
+        help="D/U after the start before averaging",
+    )
+    g.add_argument(
+        "--t-average",
+        type=float,
+        default=10.0,
+        help="length of the averaging window, D/U, after the settling",
+    )
+
+
+def check_point_window(s) -> None:
+    """The window of :func:`add_point_window_arguments` in settings ``s``: a start
+    from the developed wake (``t_start > 0``), ``t_settle >= 0``, ``t_average > 0``."""
+    from jaxflow import validate
+
+    if not s.t_start > 0:
+        raise SettingsError(
+            f"t_start must be > 0 (every point starts from the developed wake "
+            f"there), got {s.t_start:g}"
         )
+    validate.number("t_settle", s.t_settle, low=0, error=SettingsError)
+    if not s.t_average > 0:
+        raise SettingsError(f"t_average must be > 0, got {s.t_average:g}")
+
+
+def point_window_steps(s, dt: float) -> tuple[int, int]:
+    """``(n_settle, n_average)`` solver steps of step ``dt`` of the window in ``s``;
+    the start and the average refused off the time grid (below one step)."""
+    if int(round(s.t_start / dt)) < 1:
+        raise SettingsError(
+            f"t_start = {s.t_start:g} is below one time step (dt = {dt:g}): the "
+            "developed wake exists at whole steps n dt, n >= 1"
+        )
+    n_average = int(round(s.t_average / dt))
+    if n_average < 1:
+        raise SettingsError(
+            f"t_average = {s.t_average:g} is shorter than one time step "
+            f"(dt = {dt:g})"
+        )
+    return int(round(s.t_settle / dt)), n_average
+
+
+def set_help(parser: argparse.ArgumentParser, dest: str, text: str) -> None:
+    """Reword the help of ``dest`` (a flow option whose default a command sets)."""
+    for action in parser._actions:
+        if action.dest == dest:
+            action.help = text
+            return
+    raise KeyError(dest)
 
 
 def add_flow_arguments(
@@ -305,18 +422,51 @@ def build_flow(make, changes: dict, *, interval: float | None = None):
         raise SettingsError(str(err)) from None
 
 
+def flow_options(source) -> dict:
+    """The ``FlowConfig`` changes of the ``re``, ``domain`` and ``immersion`` of
+    ``source`` (parsed options or a command's settings; unset ones left out)."""
+    changes = {}
+    if getattr(source, "re", None) is not None:
+        changes["re"] = source.re
+    if getattr(source, "domain", None) is not None:
+        changes["length"], changes["height"] = source.domain
+    if getattr(source, "immersion", None) is not None:
+        changes["immersion"] = source.immersion
+    return changes
+
+
 def flow_changes(args) -> dict:
     """The ``FlowConfig`` changes the flow options ask for (unset ones left out)."""
-    changes = {}
-    if getattr(args, "re", None) is not None:
-        changes["re"] = args.re
-    if getattr(args, "domain", None) is not None:
-        changes["length"], changes["height"] = args.domain
-    if getattr(args, "immersion", None) is not None:
-        changes["immersion"] = args.immersion
+    changes = flow_options(args)
     if getattr(args, "dt", None) is not None:
         changes["dt"] = args.dt
     return changes
+
+
+def check_flow_fields(settings) -> None:
+    """The flow options every command's settings share, where it has them:
+    ``preset``, ``cells_per_d`` (one or a tuple, each >= :data:`MIN_CELLS_PER_D`),
+    ``domain``, ``immersion``, ``projections``."""
+    from jaxflow import validate
+    from jaxflow.bodies import IMMERSIONS
+    from jaxflow.envs.cylinders import PRESETS
+
+    def one_of(name, choices):
+        value = getattr(settings, name, None)
+        if value is not None:
+            validate.choice(name, value, choices, error=SettingsError)
+
+    one_of("preset", PRESETS)
+    one_of("immersion", IMMERSIONS)
+    one_of("projections", (1, 2))
+    cells = settings.cells_per_d
+    for n in cells if isinstance(cells, tuple) else (cells,):
+        validate.integer("cells_per_d", n, minimum=MIN_CELLS_PER_D, error=SettingsError)
+    if isinstance(cells, tuple) and not cells:
+        raise SettingsError("cells_per_d must name at least one resolution")
+    domain = getattr(settings, "domain", None)
+    if domain is not None and len(domain) != 2:
+        raise SettingsError(f"domain must be (length, height), got {domain}")
 
 
 # -- errors ----------------------------------------------------------------------------

@@ -63,7 +63,7 @@ class ConvergenceSettings(SettingsBase):
 
     def check(self) -> None:
         validate.number("re", self.re, low=0, low_open=True, error=SettingsError)
-        simulate.check_flow_fields(self)
+        cli.check_flow_fields(self)
         self._set("cells_per_d", tuple(sorted(set(self.cells_per_d))))
         simulate.check_window(0.0, self.t_end, self.t_average)
 
@@ -101,13 +101,13 @@ def time_step(re: float, n: int, domain=DOMAIN) -> float:
 def build_parser():
     p = cli.make_parser("python -m experiments.convergence", __doc__)
     cli.add_flow_arguments(p, cells="list", cells_default=(16, 24, 32, 48))
-    simulate.set_help(p, "cells_per_d", "cells per D, a comma list (each >= "
-                      f"{cli.MIN_CELLS_PER_D}; default 16,24,32,48)")
-    simulate.set_help(p, "re", f"Reynolds number U D / nu (default {RE:g})")
-    simulate.set_help(p, "domain", "domain length x height in D (default 30x20; the "
-                      "cylinder a third of the length from the inlet)")
-    simulate.set_help(p, "dt", "one time step in D/U for every resolution (default: "
-                      "0.3 h at Re >= 60 where stable, else 0.8 x the stability limit)")
+    cli.set_help(p, "cells_per_d", "cells per D, a comma list (each >= "
+                 f"{cli.MIN_CELLS_PER_D}; default 16,24,32,48)")
+    cli.set_help(p, "re", f"Reynolds number U D / nu (default {RE:g})")
+    cli.set_help(p, "domain", "domain length x height in D (default 30x20; the "
+                 "cylinder a third of the length from the inlet)")
+    cli.set_help(p, "dt", "one time step in D/U for every resolution (default: "
+                 "0.3 h at Re >= 60 where stable, else 0.8 x the stability limit)")
     g = p.add_argument_group("time window (D/U)")
     g.add_argument(
         "--t-end",

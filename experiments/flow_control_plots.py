@@ -5,7 +5,7 @@
   +-1 std band; several: the mean over seeds with a +-1 std band over seeds, and each
   seed thin; the deterministic evaluation's late-window values (``--eval-every``) as
   squares. Cd0 and Cd* as dashed lines (Fig. 3a): a static sweep's of the same flow,
-  or the run's own two static points (``flow_control.static_reference``).
+  or the run's own two static points (``flow_reference.static_reference``).
 * ``traces.png``: Cd and the rotation rates against time in chosen episodes (Fig. 3d).
 * ``power_gain.png`` (power task): eta per episode beside the static eta curve along
   eps1 = -eps2 (Fig. 4a).
@@ -53,7 +53,7 @@ def _t_late(settings) -> float:
 
 
 def _table(run_dir: pathlib.Path):
-    from experiments.flow_control import read_metrics
+    from experiments.flow_records import read_metrics
 
     rows = read_metrics(run_dir / "metrics.csv")
     episodes = sorted({r["episode"] for r in rows})
@@ -118,7 +118,7 @@ def learning_curve(run_dir, settings, ref=None, path=None):
                 + ("" if n_seeds == 1 else f" (mean of {n_seeds} seeds)"),
             )
         if q == "cd" and ref is not None:
-            from experiments.flow_control import reference_label
+            from experiments.flow_reference import reference_label
 
             ax.axhline(
                 ref["cd0"],
@@ -188,7 +188,7 @@ def power_gain(run_dir, settings, cd0, ref=None, path=None):
     """eta per episode (late window) and the static eta curve along eps1 = -eps2."""
     plt = _plt()
     run_dir = pathlib.Path(run_dir)
-    # The late-window means recorded per episode (flow_control.episode_stats).
+    # The late-window means recorded per episode (flow_records.episode_stats).
     episodes, t = _table(run_dir)
     eta, eps2 = t["reward_late_mean"], t["eps2_late_mean"]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))

@@ -85,17 +85,7 @@ def build_parser():
         help="length of the averaging window ending at --t-end, D/U (default: the "
         "second half of the run)",
     )
-    g = p.add_argument_group("output (a measurement: no run folder)")
-    g.add_argument(
-        "--json",
-        type=cli.path,
-        default=None,
-        metavar="PATH",
-        help="also write the results to PATH",
-    )
-    g.add_argument(
-        "--no-progress", action="store_true", help="no progress bar (logs, CI)"
-    )
+    cli.add_output_arguments(p, progress_help="no progress bar (logs, CI)")
     return p
 
 

@@ -48,9 +48,7 @@ comma list); ``windows_study.csv`` and ``gradients.npz`` after every length.
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import pathlib
 import sys
 import time
@@ -86,15 +84,8 @@ HELP = {
 }
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
+#: A finite number > 0 (the step sizes, the clip norm).
+_positive_float = cli.number(0, low_open=True)
 
 
 def _add_common(q, *, t_end: bool) -> None:
@@ -308,7 +299,7 @@ STATIC_COLUMNS = ("iteration", "eps1", "eps2", "cd", "grad1", "grad2", "wall_s")
 
 
 def _read_static_rows(path) -> list[dict]:
-    from experiments.flow_control import read_metrics
+    from experiments.flow_records import read_metrics
 
     rows = [{k: int(v) if k == "iteration" else float(v) for k, v in r.items()}
             for r in read_metrics(path)]
@@ -350,7 +341,7 @@ def run_static(settings: StaticSettings, run_dir, *, reference=None,
 def descend(run: runs.Run, settings: StaticSettings, *, finished: bool, sweep,
             progress: bool = True) -> dict:
     """The computing of :func:`run_static` in an opened run folder."""
-    from experiments.flow_control import write_rows
+    from experiments.flow_records import write_rows
 
     flow = settings.flow()
     run_dir = run.path
@@ -410,7 +401,7 @@ def _descend(run, settings, flow, stored, n_settle, n_average, n_steps, t_forwar
     import jax
     import jax.numpy as jnp
 
-    from experiments.flow_control import write_rows
+    from experiments.flow_records import write_rows
     from jaxflow.control import mean_drag_objective, optimise_static
     from jaxflow.solver import make_rollout
     from jaxflow.wake import developed_wake

@@ -40,7 +40,8 @@ import time
 import numpy as np
 
 from experiments import cli, runs
-from experiments.flow_control import read_metrics, sweep_reference, write_rows
+from experiments.flow_records import read_metrics, write_rows
+from experiments.flow_reference import sweep_reference
 from experiments.settings import SettingsBase, SettingsError, require
 from jaxflow import validate
 from jaxflow.envs.cylinders import PRESETS
@@ -132,14 +133,7 @@ class FlowSettings(SettingsBase):
                 f"{flow.dt:g}): the wake is developed from rest over whole steps")
 
     def flow_changes(self) -> dict:
-        changes = {"cells_per_d": self.cells_per_d}
-        if self.re is not None:
-            changes["re"] = self.re
-        if self.domain is not None:
-            changes["length"], changes["height"] = self.domain
-        if self.immersion is not None:
-            changes["immersion"] = self.immersion
-        return changes
+        return {"cells_per_d": self.cells_per_d, **cli.flow_options(self)}
 
     @property
     def time_step(self) -> float:

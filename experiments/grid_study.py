@@ -27,7 +27,7 @@ import pathlib
 import sys
 import time
 
-from experiments import cli, runs, simulate
+from experiments import cli, runs
 from experiments.settings import SettingsBase, SettingsError
 from jaxflow import validate
 from jaxflow.envs.cylinders import PRESETS
@@ -53,7 +53,7 @@ class GridStudySettings(SettingsBase):
     t_average: float = 10.0
 
     def check(self) -> None:
-        simulate.check_flow_fields(self)
+        cli.check_flow_fields(self)
         for name in ("mask_width", "eps_list"):
             if not getattr(self, name):
                 raise SettingsError(f"{name} must name at least one value")
@@ -66,27 +66,14 @@ class GridStudySettings(SettingsBase):
                     f"eps_list: {e:g} is outside [-{EPS_LIMIT:g}, {EPS_LIMIT:g}] (the "
                     "flows' largest rotation rate)"
                 )
-        if not self.t_start > 0:
-            raise SettingsError(
-                f"t_start must be > 0 (every point starts from the developed wake "
-                f"there), got {self.t_start:g}"
-            )
-        validate.number("t_settle", self.t_settle, low=0, error=SettingsError)
-        if not self.t_average > 0:
-            raise SettingsError(f"t_average must be > 0, got {self.t_average:g}")
+        cli.check_point_window(self)
 
     def flow(self, n: int, w: float):
         """The flow at ``n`` cells per D and band half-width ``w`` cells."""
         from jaxflow.config import PRESETS as FLOWS
 
         make = FLOWS[self.preset]
-        changes = {"cells_per_d": n, "mask_width": w}
-        if self.re is not None:
-            changes["re"] = self.re
-        if self.domain is not None:
-            changes["length"], changes["height"] = self.domain
-        if self.immersion is not None:
-            changes["immersion"] = self.immersion
+        changes = {"cells_per_d": n, "mask_width": w, **cli.flow_options(self)}
         try:
             dt = self.dt if self.dt is not None else time_step(make, changes)
             return make(**changes, dt=dt)
@@ -95,18 +82,7 @@ class GridStudySettings(SettingsBase):
 
     def window_steps(self, dt: float) -> tuple[int, int]:
         """``(n_settle, n_average)``; a start or an average below one step refused."""
-        if round(self.t_start / dt) < 1:
-            raise SettingsError(
-                f"t_start = {self.t_start:g} is below one time step (dt = {dt:g}): the "
-                "developed wake exists at whole steps n dt, n >= 1"
-            )
-        n_average = round(self.t_average / dt)
-        if n_average < 1:
-            raise SettingsError(
-                f"t_average = {self.t_average:g} is shorter than one time step "
-                f"(dt = {dt:g})"
-            )
-        return round(self.t_settle / dt), n_average
+        return cli.point_window_steps(self, dt)
 
     def points(self):
         return [(n, w, e) for n in self.cells_per_d for w in self.mask_width
@@ -175,11 +151,11 @@ def convergence(rows) -> list[dict]:
 def build_parser():
     p = cli.make_parser("python -m experiments.grid_study", __doc__)
     cli.add_flow_arguments(p, presets=PRESETS, cells="list", cells_default=(24, 32, 48))
-    simulate.set_help(p, "cells_per_d", "cells per D, a comma list (each >= "
-                      f"{cli.MIN_CELLS_PER_D}; default 24,32,48)")
-    simulate.set_help(p, "dt", "one time step in D/U for every resolution (default: "
-                      "0.0075 x 24 / n, or 0.8 x the stability limit where that is "
-                      "above it)")
+    cli.set_help(p, "cells_per_d", "cells per D, a comma list (each >= "
+                 f"{cli.MIN_CELLS_PER_D}; default 24,32,48)")
+    cli.set_help(p, "dt", "one time step in D/U for every resolution (default: "
+                 "0.0075 x 24 / n, or 0.8 x the stability limit where that is "
+                 "above it)")
     g = p.add_argument_group("study")
     g.add_argument(
         "--mask-width",
@@ -196,24 +172,7 @@ def build_parser():
         help="the rates studied, eps2 = -eps1 = E, a comma list (this command "
         f"studies several; |E| <= {EPS_LIMIT:g}; default 0,2.5,5)",
     )
-    g.add_argument(
-        "--t-start",
-        type=float,
-        default=80.0,
-        help="the developed wake every point starts from, D/U (cached)",
-    )
-    g.add_argument(
-        "--t-settle",
-        type=float,
-        default=5.0,
-        help="D/U after the start before averaging",
-    )
-    g.add_argument(
-        "--t-average",
-        type=float,
-        default=10.0,
-        help="length of the averaging window, D/U, after the settling",
-    )
+    cli.add_point_window_arguments(g)
     cli.add_run_arguments(p, run_dir_default="runs/grid-<preset>-<time>")
     return p
 

@@ -77,7 +77,7 @@ def cases_of(stored: dict) -> dict:
 def table(out, target: float | None) -> list[dict]:
     """Per case: mean +- std over seeds of Cd in the first and last episodes, and the
     first episode whose Cd reaches ``target`` per seed."""
-    from experiments.flow_control import read_metrics
+    from experiments.flow_records import read_metrics
 
     rows = []
     for case in CASE_ORDER:
@@ -199,8 +199,8 @@ def main(argv=None) -> int:
 
 def report(run: runs.Run, args, cases: dict, ref) -> dict:
     """The ablation's table (``ablation.json``) and figure (``ablation.png``)."""
-    from experiments.flow_control import _atomic_text
     from experiments.flow_control_plots import compare_runs
+    from experiments.flow_records import _atomic_text
 
     target = None
     if ref is not None:

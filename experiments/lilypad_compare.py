@@ -73,17 +73,7 @@ def build_parser():
         default=20.0,
         help="length of the averaging window, D/U (ends each continuation)",
     )
-    g = p.add_argument_group("output (a measurement: no run folder)")
-    g.add_argument(
-        "--json",
-        type=cli.path,
-        default=None,
-        metavar="PATH",
-        help="also write the results to PATH",
-    )
-    g.add_argument(
-        "--no-progress", action="store_true", help="no progress bars (logs, CI)"
-    )
+    cli.add_output_arguments(p)
     return p
 
 

@@ -25,21 +25,6 @@ from experiments import cli, runs
 from experiments.settings import SettingsError
 
 
-def _add_output_arguments(p) -> None:
-    """``--json`` and ``--no-progress``: a measurement writes no run folder."""
-    g = p.add_argument_group("output (a measurement: no run folder)")
-    g.add_argument(
-        "--json",
-        type=cli.path,
-        default=None,
-        metavar="PATH",
-        help="also write the results to PATH",
-    )
-    g.add_argument(
-        "--no-progress", action="store_true", help="no progress bars (logs, CI)"
-    )
-
-
 def build_parser():
     from jaxflow.envs.cylinders import PRESETS
 
@@ -84,7 +69,7 @@ def build_parser():
         default=0.5,
         help="CV = the bodies' bounding box grown by this much on every side (D)",
     )
-    _add_output_arguments(p)
+    cli.add_output_arguments(p)
     return p
 
 

@@ -44,32 +44,6 @@ def steps(t: float, dt: float) -> int:
     return int(round(t / dt))
 
 
-def check_flow_fields(settings) -> None:
-    """The flow options every command's settings share, where it has them:
-    ``preset``, ``cells_per_d`` (one or a tuple, each >= ``cli.MIN_CELLS_PER_D``),
-    ``domain``, ``immersion``, ``projections``."""
-    from jaxflow.bodies import IMMERSIONS
-
-    def one_of(name, choices):
-        value = getattr(settings, name, None)
-        if value is not None:
-            validate.choice(name, value, choices, error=SettingsError)
-
-    one_of("preset", PRESETS)
-    one_of("immersion", IMMERSIONS)
-    one_of("projections", (1, 2))
-    cells = settings.cells_per_d
-    for n in cells if isinstance(cells, tuple) else (cells,):
-        validate.integer(
-            "cells_per_d", n, minimum=cli.MIN_CELLS_PER_D, error=SettingsError
-        )
-    if isinstance(cells, tuple) and not cells:
-        raise SettingsError("cells_per_d must name at least one resolution")
-    domain = getattr(settings, "domain", None)
-    if domain is not None and len(domain) != 2:
-        raise SettingsError(f"domain must be (length, height), got {domain}")
-
-
 @dataclasses.dataclass(frozen=True)
 class SimulateSettings(SettingsBase):
     """One flow at fixed rates (the command line's options; None: the preset's)."""
@@ -93,7 +67,7 @@ class SimulateSettings(SettingsBase):
     force: str = "total"  # the printed coefficients' force (both go to the results)
 
     def check(self) -> None:
-        check_flow_fields(self)
+        cli.check_flow_fields(self)
         validate.choice("dtype", self.dtype, DTYPES, error=SettingsError)
         validate.choice("force", self.force, FORCES, error=SettingsError)
         check_window(self.t_start, self.t_end, self.t_average)
@@ -118,13 +92,8 @@ class SimulateSettings(SettingsBase):
             "projections": self.projections,
             "max_rotation": float(np.max(np.abs(self.rates))),
             "dt": self.dt,
+            **cli.flow_options(self),
         }
-        if self.re is not None:
-            changes["re"] = self.re
-        if self.domain is not None:
-            changes["length"], changes["height"] = self.domain
-        if self.immersion is not None:
-            changes["immersion"] = self.immersion
         base = cli.build_flow(FLOWS[self.preset], changes)
         if not (self.single or self.x0 is not None):
             return base
@@ -293,15 +262,6 @@ def report(result: dict, force: str = "total") -> None:
     print(f"{n} steps in {wall:.1f} s ({n / wall:.0f} steps/s, compile included)")
     if "recirculation_length" in result:
         print(f"recirculation length {result['recirculation_length']:.3f} D")
-
-
-def set_help(parser, dest: str, text: str) -> None:
-    """Reword the help of ``dest`` (a flow option whose default a command sets)."""
-    for action in parser._actions:
-        if action.dest == dest:
-            action.help = text
-            return
-    raise KeyError(dest)
 
 
 def build_parser():

@@ -83,9 +83,7 @@ class SweepSettings(SettingsBase):
     t_average: float = 10.0
 
     def check(self) -> None:
-        from experiments.simulate import check_flow_fields
-
-        check_flow_fields(self)
+        cli.check_flow_fields(self)
         if self.n < 1 or self.n % 2 == 0:
             raise SettingsError(
                 f"n must be an odd integer >= 1 (the grid must hold eps = 0 for Cd0), "
@@ -97,14 +95,7 @@ class SweepSettings(SettingsBase):
                 f"eps_max must be in [0, {EPS_LIMIT:g}] (the flows' largest rotation "
                 f"rate), got {self.eps_max:g}"
             )
-        if not self.t_start > 0:
-            raise SettingsError(
-                f"t_start must be > 0 (every point starts from the developed wake "
-                f"there), got {self.t_start:g}"
-            )
-        validate.number("t_settle", self.t_settle, low=0, error=SettingsError)
-        if not self.t_average > 0:
-            raise SettingsError(f"t_average must be > 0, got {self.t_average:g}")
+        cli.check_point_window(self)
 
     def flow_config(self):
         """The swept flow (its ``max_rotation`` is ``eps_max``); SettingsError if
@@ -115,13 +106,8 @@ class SweepSettings(SettingsBase):
             "cells_per_d": self.cells_per_d,
             "max_rotation": self.eps_max,
             "dt": self.dt,
+            **cli.flow_options(self),
         }
-        if self.re is not None:
-            changes["re"] = self.re
-        if self.domain is not None:
-            changes["length"], changes["height"] = self.domain
-        if self.immersion is not None:
-            changes["immersion"] = self.immersion
         if self.projections is not None:
             changes["projections"] = self.projections
         # the learning commands' step (a whole number per control interval), so
@@ -133,18 +119,7 @@ class SweepSettings(SettingsBase):
     def window_steps(self, dt: float) -> tuple[int, int]:
         """``(n_settle, n_average)`` solver steps; the start and the average refused
         off the time grid (below one step)."""
-        if int(round(self.t_start / dt)) < 1:
-            raise SettingsError(
-                f"t_start = {self.t_start:g} is below one time step (dt = {dt:g}): the "
-                "developed wake exists at whole steps n dt, n >= 1"
-            )
-        n_average = int(round(self.t_average / dt))
-        if n_average < 1:
-            raise SettingsError(
-                f"t_average = {self.t_average:g} is shorter than one time step "
-                f"(dt = {dt:g})"
-            )
-        return int(round(self.t_settle / dt)), n_average
+        return cli.point_window_steps(self, dt)
 
 
 def grid_points(n: int, eps_max: float) -> np.ndarray:
@@ -406,24 +381,7 @@ def build_parser():
         default=5.0,
         help=f"the grid spans [-eps_max, eps_max]^2 (<= {EPS_LIMIT:g})",
     )
-    g.add_argument(
-        "--t-start",
-        type=float,
-        default=80.0,
-        help="the developed wake every point starts from, D/U (cached)",
-    )
-    g.add_argument(
-        "--t-settle",
-        type=float,
-        default=5.0,
-        help="D/U after the start before averaging",
-    )
-    g.add_argument(
-        "--t-average",
-        type=float,
-        default=10.0,
-        help="length of the averaging window, D/U, after the settling",
-    )
+    cli.add_point_window_arguments(g)
     g.add_argument(
         "--batch",
         type=cli.positive_int,

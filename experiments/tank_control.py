@@ -37,12 +37,12 @@ import time
 import numpy as np
 
 from experiments import cli, runs
-from experiments.flow_control import (
+from experiments.flow_experiment import td3_params
+from experiments.flow_records import (
     episode_stats,
     history_template,
     read_metrics,
     summarise,
-    td3_params,
     write_metrics,
     write_trace,
 )
@@ -185,7 +185,7 @@ class FigureSettings:
 
 @dataclasses.dataclass(frozen=True)
 class RunRecord:
-    """What :func:`experiments.flow_control.summarise` reads of an experiment, as the
+    """What :func:`experiments.flow_records.summarise` reads of an experiment, as the
     run's manifest stores it (so a finished run is summarised without a tank)."""
 
     cd0: float | None

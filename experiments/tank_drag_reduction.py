@@ -93,6 +93,21 @@ def add_learning_arguments(
         )
 
 
+def learning_fields(args) -> dict:
+    """The ``TankSettings`` fields of :func:`add_learning_arguments`' options (but
+    ``--explore-std``)."""
+    return dict(
+        episodes=args.episodes,
+        seeds=args.seeds,
+        seed=args.seed,
+        eval_every=args.eval_every,
+        updates=args.updates,
+        learning_rate=args.lr,
+        batch_size=args.batch,
+        hidden=tuple(args.hidden),
+    )
+
+
 def build_parser():
     from experiments.tank_control import REFERENCES, TASKS
 
@@ -122,14 +137,7 @@ def settings_from_args(args):
     return TankSettings(
         case=args.case,
         task=args.task,
-        episodes=args.episodes,
-        seeds=args.seeds,
-        seed=args.seed,
-        eval_every=args.eval_every,
-        updates=args.updates,
-        learning_rate=args.lr,
-        batch_size=args.batch,
-        hidden=tuple(args.hidden),
+        **learning_fields(args),
         explore_std=args.explore_std,
         cd0=args.cd0,
         reference=args.reference,
@@ -183,32 +191,61 @@ def lost_link(parser, err, path) -> int:
     return 1
 
 
+def prepare_tank(parser, argv, command: str, *, build, default_dir):
+    """A tank command's checked command line (``cli.prepare``, the link's options
+    free on ``--resume``), its token kept out of the manifest (:func:`scrub_token`)
+    and its link (:func:`link_from`): ``(prep, link, token)``."""
+    prep = cli.prepare(
+        parser,
+        argv,
+        command,
+        build=build,
+        default_dir=default_dir,
+        free=LINK_OPTIONS,
+        outputs=("json",),
+    )
+    token = scrub_token(prep)
+    return prep, link_from(prep, parser), token
+
+
+def tank_failures() -> tuple[type[BaseException], ...]:
+    """What a run on the tank reports with :func:`tank_failure`: no tank at the URL
+    before the run starts, a failed tow, a lost connection."""
+    from experiments.tank_control import TankUnreachable
+    from jaxflow.envs.tank import TankError
+
+    return (TankUnreachable, TankError, ConnectionError, OSError)
+
+
+def tank_failure(parser, err, path) -> int:
+    """One of :func:`tank_failures`, exit status 1: the error line, and for a run that
+    had started the command that continues it (:func:`lost_link`)."""
+    from experiments.tank_control import TankUnreachable
+
+    if isinstance(err, TankUnreachable):  # no run folder was made
+        print(f"{parser.prog}: {err}", file=sys.stderr)
+        return 1
+    return lost_link(parser, err, path)
+
+
 def main(argv=None) -> int:
     from experiments import tank_control
-    from jaxflow.envs.tank import TankError
 
     parser = build_parser()
     with cli.errors(parser):
-        prep = cli.prepare(
+        prep, link, token = prepare_tank(
             parser,
             argv,
             COMMAND,
             build=settings_from_args,
             default_dir=lambda a, s: cli.default_run_dir(s.name),
-            free=LINK_OPTIONS,
-            outputs=("json",),
         )
-        token = scrub_token(prep)
-        link = link_from(prep, parser)
         try:
             results = tank_control.execute(
                 prep, link, token=token, progress=not prep.args.no_progress
             )
-        except tank_control.TankUnreachable as err:
-            print(f"{parser.prog}: {err}", file=sys.stderr)
-            return 1
-        except (TankError, ConnectionError, OSError) as err:
-            return lost_link(parser, err, prep.path)
+        except tank_failures() as err:
+            return tank_failure(parser, err, prep.path)
         if results is None:  # stopped early (stop_after, tests)
             print(f"stopped; continue with: {parser.prog} --resume {prep.path}")
             return 0

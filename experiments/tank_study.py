@@ -87,23 +87,17 @@ def build_parser():
 
 
 def settings_from_args(args) -> TankStudySettings:
+    from experiments import tank_drag_reduction as single
+
     return TankStudySettings(
-        episodes=args.episodes,
-        seeds=args.seeds,
-        seed=args.seed,
-        eval_every=args.eval_every,
-        updates=args.updates,
-        learning_rate=args.lr,
-        batch_size=args.batch,
-        hidden=tuple(args.hidden),
-        reference=args.reference,
+        **single.learning_fields(args), reference=args.reference
     )
 
 
 def table(out: pathlib.Path, reader=None) -> list[dict]:
     """The study's rows from its task folders (``reader(name, parse)`` reads a file
     of the study, ``name`` relative to it; default: plain reads)."""
-    from experiments.flow_control import read_metrics
+    from experiments.flow_records import read_metrics
 
     def plain(name, parse):
         return parse(pathlib.Path(out) / name)
@@ -223,21 +217,16 @@ def report(run: runs.Run, settings: TankStudySettings) -> dict:
 def main(argv=None) -> int:
     from experiments import tank_control
     from experiments import tank_drag_reduction as single
-    from jaxflow.envs.tank import TankError
 
     parser = build_parser()
     with cli.errors(parser):
-        prep = cli.prepare(
+        prep, link, token = single.prepare_tank(
             parser,
             argv,
             COMMAND,
             build=settings_from_args,
             default_dir=lambda a, s: cli.default_run_dir("tank-study"),
-            free=single.LINK_OPTIONS,
-            outputs=("json",),
         )
-        token = single.scrub_token(prep)
-        link = single.link_from(prep, parser)
         try:
             if not prep.resumed:
                 # Reach the tank and size the run before the study folder is made.
@@ -246,11 +235,8 @@ def main(argv=None) -> int:
                 tank_control.check_fits(first, env.n_actions)
             results = run_tasks(prep, link, token=token,
                                 progress=not prep.args.no_progress)
-        except tank_control.TankUnreachable as err:
-            print(f"{parser.prog}: {err}", file=sys.stderr)
-            return 1
-        except (TankError, ConnectionError, OSError) as err:
-            return single.lost_link(parser, err, prep.path)
+        except single.tank_failures() as err:
+            return single.tank_failure(parser, err, prep.path)
         runs.write_output_json(prep.args.json, results)
     print_table(results)
     return 0

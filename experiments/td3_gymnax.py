@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import pathlib
 import sys
 import time
@@ -159,37 +158,6 @@ class GymnaxSettings(SettingsBase):
         return s
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def _number(low: float, *, low_open: bool, high: float | None = None):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"expected a number, got {text!r}") from None
-        ok = math.isfinite(value) and (value > low if low_open else value >= low)
-        if high is not None:
-            ok = ok and value <= high
-        if not ok:
-            rng = f"> {low:g}" if low_open else f">= {low:g}"
-            if high is not None:
-                rng += f" and <= {high:g}"
-            raise argparse.ArgumentTypeError(
-                f"must be a finite number {rng}, got {text}")
-        return value
-
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = cli.make_parser("python -m experiments.td3_gymnax", __doc__)
     count = cli.positive_int
@@ -202,29 +170,29 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--protocol", choices=sorted(PROTOCOLS), default="online",
                    help="online: an update per step; episodic: Fan et al.'s")
     g.add_argument("--seeds", type=count, default=5, help="seeds trained at once")
-    g.add_argument("--seed", type=_nonneg_int, default=0,
+    g.add_argument("--seed", type=cli.nonnegative_int, default=0,
                    help="base key; seed i: fold_in (default 0)")
     g.add_argument("--episodes", type=count, default=50, help="training episodes")
-    g.add_argument("--lr", type=_number(0, low_open=True), default=None,
+    g.add_argument("--lr", type=cli.number(0, low_open=True), default=None,
                    help="learning rate (default: 3e-4 online, 1e-4 episodic)")
     g.add_argument("--batch", type=count, default=None,
                    help="batch per update (default: 256 online, 512 episodic)")
     g.add_argument("--hidden", type=cli.positive_int, nargs="+", default=[256, 256],
                    metavar="WIDTH", help="hidden layer widths")
-    g.add_argument("--warmup-episodes", type=_nonneg_int, default=None,
+    g.add_argument("--warmup-episodes", type=cli.nonnegative_int, default=None,
                    help="random-action episodes first (default: 5 online, 0 "
                    "episodic)")
     g.add_argument("--updates", type=count, default=None,
                    help="episodic: critic updates per episode (default 1000)")
-    g.add_argument("--gamma", type=_number(0, low_open=False, high=1), default=0.99,
+    g.add_argument("--gamma", type=cli.number(0, low_open=False, high=1), default=0.99,
                    help="discount factor")
-    g.add_argument("--tau", type=_number(0, low_open=True, high=1), default=0.005,
+    g.add_argument("--tau", type=cli.number(0, low_open=True, high=1), default=0.005,
                    help="target network step")
-    g.add_argument("--explore-std", type=_number(0, low_open=False), default=0.1,
+    g.add_argument("--explore-std", type=cli.number(0, low_open=False), default=0.1,
                    help="std of the exploration noise")
-    g.add_argument("--target-noise", type=_number(0, low_open=False), default=0.2,
+    g.add_argument("--target-noise", type=cli.number(0, low_open=False), default=0.2,
                    help="std of the target policy's smoothing noise")
-    g.add_argument("--noise-clip", type=_number(0, low_open=False), default=0.5,
+    g.add_argument("--noise-clip", type=cli.number(0, low_open=False), default=0.5,
                    help="clip of the smoothing noise")
     g.add_argument("--capacity", type=count, default=None,
                    help="replay buffer size (default: every step of the run, <= 1e6)")

@@ -17,25 +17,16 @@ import jax
 import numpy as np
 import pytest
 from flax import serialization
+from runhelp import COARSE_TASK, wake_cache
 
 from agents import checkpoint
 from experiments import drag_reduction, flow_control, power_gain
 from experiments.flow_control import Settings, SettingsError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-# 8 cells per D (128 x 64; dt 0.12/7, 7 steps per action), 1 D/U of control from
-# t = 1: 9 actions per episode, the late window t >= 1.75 its last 3.
+# runhelp.COARSE_TASK: 9 actions per episode, the late window t >= 1.75 its last 3.
 SMALL = [
-    "--cells-per-d",
-    "8",
-    "--t-start",
-    "1",
-    "--t-end",
-    "2",
-    "--t-settle",
-    "0.75",
-    "--batch",
-    "8",
+    *COARSE_TASK,
     "--updates",
     "10",
     "--hidden",
@@ -47,14 +38,8 @@ SMALL = [
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    path = tmp_path_factory.mktemp("wake")
-    old = os.environ.get("JAXFLOW_CACHE")
-    os.environ["JAXFLOW_CACHE"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("JAXFLOW_CACHE")
-    else:
-        os.environ["JAXFLOW_CACHE"] = old
+    with wake_cache(tmp_path_factory.mktemp("wake")) as path:
+        yield path
 
 
 def cli(args, **kw):

@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 import pytest
+from runhelp import forbid
 
 from experiments import gradient_control, runs
 from experiments.gradient_policy import (
@@ -43,12 +44,11 @@ def no_compute(monkeypatch):
     import jaxflow.envs.cylinders
     import jaxflow.wake
 
-    def computed(*a, **k):
-        raise AssertionError("computed before refusing")
-
-    monkeypatch.setattr(jaxflow.wake, "developed_wake", computed)
-    monkeypatch.setattr(jaxflow.envs.cylinders, "make_cylinder_env", computed)
-    monkeypatch.setattr(jaxflow.control, "mean_drag_objective", computed)
+    forbid(monkeypatch, [
+        (jaxflow.wake, "developed_wake"),
+        (jaxflow.envs.cylinders, "make_cylinder_env"),
+        (jaxflow.control, "mean_drag_objective"),
+    ])
 
 
 def refused(main, argv, message, capsys):

@@ -5,12 +5,12 @@ continues, refuses or rewrites as the protocol says. Tiny grids: 8 cells per D, 
 wake developed to t = 1, episodes of 1 D/U (9 actions)."""
 
 import json
-import os
 import shutil
 
 import numpy as np
 import pytest
 from flax import serialization
+from runhelp import COARSE_TASK, forbid, wake_cache
 
 from agents import checkpoint
 from experiments import drag_reduction, flow_control, kalman_ablation, power_gain, runs
@@ -18,16 +18,7 @@ from experiments.flow_control import Settings
 from experiments.settings import SettingsError
 
 SMALL = [
-    "--cells-per-d",
-    "8",
-    "--t-start",
-    "1",
-    "--t-end",
-    "2",
-    "--t-settle",
-    "0.75",
-    "--batch",
-    "8",
+    *COARSE_TASK,
     "--updates",
     "5",
     "--hidden",
@@ -58,14 +49,8 @@ def fake_sweep(folder, **summary):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    path = tmp_path_factory.mktemp("wake")
-    old = os.environ.get("JAXFLOW_CACHE")
-    os.environ["JAXFLOW_CACHE"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("JAXFLOW_CACHE")
-    else:
-        os.environ["JAXFLOW_CACHE"] = old
+    with wake_cache(tmp_path_factory.mktemp("wake")) as path:
+        yield path
 
 
 @pytest.fixture(autouse=True)
@@ -82,14 +67,13 @@ def no_compute(monkeypatch):
     import jaxflow.wake
     from experiments import static_sweep
 
-    def computed(*a, **k):
-        raise AssertionError("computed before refusing")
-
-    monkeypatch.setattr(flow_control, "Experiment", computed)
-    monkeypatch.setattr(agents.trainer, "make_trainer", computed)
-    monkeypatch.setattr(jaxflow.wake, "developed_wake", computed)
-    monkeypatch.setattr(jaxflow.envs.cylinders, "make_cylinder_env", computed)
-    monkeypatch.setattr(static_sweep, "make_batch_runner", computed)
+    forbid(monkeypatch, [
+        (flow_control, "Experiment"),
+        (agents.trainer, "make_trainer"),
+        (jaxflow.wake, "developed_wake"),
+        (jaxflow.envs.cylinders, "make_cylinder_env"),
+        (static_sweep, "make_batch_runner"),
+    ])
 
 
 def refused(main, argv, message, capsys):

@@ -10,6 +10,7 @@ if it is called).
 import importlib
 
 import pytest
+from runhelp import forbid
 
 from experiments import (
     bench_td3,
@@ -37,14 +38,8 @@ EXPENSIVE = {
 
 @pytest.fixture
 def no_computing(monkeypatch):
-    def forbidden(*args, **kwargs):
-        raise AssertionError("computed before refusing the input")
-
     for entries in EXPENSIVE.values():
-        for module, name in entries:
-            if isinstance(module, str):
-                module = importlib.import_module(module)
-            monkeypatch.setattr(module, name, forbidden)
+        forbid(monkeypatch, entries, message="computed before refusing the input")
 
 
 def refused(module: str, argv, capsys) -> str:

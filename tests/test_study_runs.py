@@ -15,6 +15,7 @@ import shutil
 
 import numpy as np
 import pytest
+from runhelp import forbid, manifest
 
 from experiments import convergence, grid_study, runs, simulate, static_sweep
 from experiments.settings import SettingsError
@@ -48,13 +49,13 @@ def no_compute(monkeypatch):
     """Every flow computation of the four commands raises ``Computed``."""
     from jaxflow import wake
 
-    def computed(*args, **kwargs):
-        raise Computed("the command computed before refusing")
-
-    monkeypatch.setattr(wake, "developed_wake", computed)
-    monkeypatch.setattr(wake, "run_from_rest", computed)
-    monkeypatch.setattr(static_sweep, "make_batch_runner", computed)
-    monkeypatch.setattr(grid_study, "measure", computed)
+    forbid(
+        monkeypatch,
+        [(wake, "developed_wake"), (wake, "run_from_rest"),
+         (static_sweep, "make_batch_runner"), (grid_study, "measure")],
+        Computed,
+        "the command computed before refusing",
+    )
 
 
 def refused(main, argv, message, capsys):
@@ -68,10 +69,6 @@ def refused(main, argv, message, capsys):
     assert last.startswith("python -m experiments."), last
     assert message in last, last
     return last
-
-
-def manifest(folder):
-    return json.loads((folder / runs.MANIFEST).read_text())
 
 
 def copy(src, dst):

@@ -16,6 +16,7 @@ import socket
 import numpy as np
 import pytest
 from fake_tank import serve as fake_tank
+from runhelp import forbid, manifest
 
 from agents import serve
 from experiments import bench_tank, runs, tank_control, tank_study
@@ -46,11 +47,11 @@ def refused(main, argv, capsys) -> str:
 def no_tank(monkeypatch):
     """Any tank contact (or trainer) fails the test: the check must come first."""
 
-    def touched(*args, **kwargs):
-        raise AssertionError("the tank was contacted before the input was checked")
-
-    monkeypatch.setattr(tank_control, "connect", touched)
-    monkeypatch.setattr(tank_control, "TankExperiment", touched)
+    forbid(
+        monkeypatch,
+        [(tank_control, "connect"), (tank_control, "TankExperiment")],
+        message="the tank was contacted before the input was checked",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -84,10 +85,6 @@ def finished(partial, tmp_path_factory):
 def copy_of(folder, tmp_path):
     shutil.copytree(folder, tmp_path / "run")
     return tmp_path / "run"
-
-
-def manifest(path):
-    return json.loads((path / runs.MANIFEST).read_text())
 
 
 # -- tank_drag_reduction: the run folder ----------------------------------------------

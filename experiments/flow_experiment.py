@@ -1,0 +1,136 @@
+"""The experiment a flow-control :class:`~experiments.flow_settings.Settings`
+describes: the cylinders' environment (with the Kalman filter of case I), the TD3
+agent's configuration and hyperparameters, and the trainer of ``agents.trainer``
+(:class:`Experiment`); the action times of a task. ``experiments.flow_control``
+re-exports every name.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from experiments.flow_records import history_template
+from experiments.flow_settings import Settings
+from experiments.settings import require
+from jaxflow.envs.cylinders import REWARD_PARAMS
+
+if TYPE_CHECKING:
+    from agents.td3 import TD3Params
+
+
+def td3_params(s) -> TD3Params:
+    """The traced TD3 hyperparameters of any settings with the TD3 fields (the
+    simulated flow's :class:`Settings`, the tank's ``TankSettings``)."""
+    import jax.numpy as jnp
+
+    from agents.td3 import TD3Params
+
+    return TD3Params(
+        **{
+            k: jnp.float32(getattr(s, k))
+            for k in (
+                "learning_rate",
+                "gamma",
+                "tau",
+                "target_noise",
+                "noise_clip",
+                "explore_std",
+            )
+        }
+    )
+
+
+def env_params(settings: Settings, base, cd0: float | None):
+    """The task's ``EnvParams`` for ``settings`` from the environment's defaults
+    ``base``: the reward's weights (``REWARD_PARAMS``), eps_max, Cd0, C_f, noise."""
+    return base._replace(
+        eps_max=settings.eps_max,
+        **REWARD_PARAMS[settings.reward],
+        cd0=0.0 if cd0 is None else cd0,
+        c_f=base.c_f if settings.c_f is None else settings.c_f,
+        obs_noise=settings.sensor_noise,
+    )
+
+
+class Experiment:
+    """The environment, agent and trainer that :class:`Settings` describe."""
+
+    def __init__(self, settings: Settings, *, progress: bool = True, cache=None):
+
+        from agents.td3 import TD3Config
+        from agents.trainer import TrainConfig, make_trainer
+        from jaxflow.envs.cylinders import make_cylinder_env, uncontrolled_mean_cd
+        from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
+        from jaxflow.filters import KalmanParams
+
+        s = self.settings = require(settings, Settings, "Experiment(): settings")
+        self.task = s.task()
+        base = make_cylinder_env(self.task, progress=progress, directory=cache)
+        self.base_env = base
+        self.cd0 = None
+        if s.reward == "power":
+            self.cd0 = s.cd0 if s.cd0 is not None else uncontrolled_mean_cd(base)
+        flow_params = env_params(s, base.default_params, self.cd0)
+        if s.filter == "kalman":
+            env = KalmanFilterObservation(base)
+            self.env_params = FilteredParams(env=flow_params, kf=KalmanParams())
+        else:
+            env = base
+            self.env_params = flow_params
+        self.flow_params = flow_params
+        self.env = env
+        n = self.task.n_actions
+        self.td3_config = TD3Config(
+            obs_dim=2,
+            action_dim=self.task.action_dim,
+            hidden=s.hidden,
+            batch_size=s.batch_size,
+            capacity=s.buffer_capacity(n),
+        )
+        self.hp = td3_params(s)
+        self.train_config = TrainConfig(
+            horizon=n,
+            n_seeds=s.seeds,
+            chunk=s.auto_chunk(n, self.task.steps_per_action),
+            n_updates=s.updates,
+            log_keys=("cd", "cl", "eps"),
+        )
+        self.trainer = make_trainer(
+            env, self.env_params, self.td3_config, self.train_config
+        )
+        self.times = action_times(self.task)
+
+    def keys(self):
+        import jax
+
+        from agents.td3 import seed_keys
+
+        base = jax.random.PRNGKey(self.settings.seed)
+        return seed_keys(jax.random.fold_in(base, 0), self.settings.seeds), (
+            jax.random.fold_in(base, 1)
+        )
+
+    def initial_state(self) -> dict:
+        train_keys, _ = self.keys()
+        return {
+            "carry": self.trainer.init(train_keys),
+            "episode": 0,
+            "history": history_template(self.settings.episodes, self.settings.seeds),
+        }
+
+    def flow_state(self, carry, seed: int = 0):
+        """Seed ``seed``'s flow state at the end of the last episode."""
+        import jax
+
+        from agents.trainer import host
+
+        env_state = carry.env_state
+        env_state = getattr(env_state, "env", env_state)  # under the Kalman wrapper
+        return jax.tree.map(lambda x: host(x)[seed], env_state.flow)
+
+
+def action_times(task) -> np.ndarray:
+    """Time of each action's end, for traces and the late window."""
+    return task.t_start + task.action_dt * np.arange(1, task.n_actions + 1)

@@ -1,0 +1,364 @@
+"""The settings of a flow-control training run (the simulated cylinders).
+
+:class:`Settings`, the frozen, validated description of a run of
+``python -m experiments.drag_reduction``, ``power_gain`` and ``kalman_ablation``
+(Fan et al., arXiv 2003.03419, Sec. 3): the flow, the task, the TD3 agent; what they
+build (the flow, the task, the memory a run needs, the automatic chunk length); and
+what a run folder's manifest records of them (:func:`options_of`,
+:func:`manifest_extra`). ``experiments.flow_control`` re-exports every name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+import numpy as np
+
+from experiments import cli, runs
+from experiments.cli import MIN_CELLS_PER_D
+from experiments.settings import SettingsBase, SettingsError
+from jaxflow import validate
+from jaxflow.envs.cylinders import CASES, FILTERS, PRESETS, REWARDS
+
+#: The commands whose run folders this library writes.
+DRAG_COMMAND = "experiments.drag_reduction"
+POWER_COMMAND = "experiments.power_gain"
+#: Seconds of solver work per compiled acting call, so progress shows at least
+#: every 15 s on a 2-core machine.
+CHUNK_BUDGET_S = 5.0
+#: Measured cost of one solver step on the paper grid, per flow in a vmapped batch
+#: (BENCHMARKS.md, 2-core CPU): the basis of the automatic chunk length.
+STEP_COST_S = {1: 1.2e-3, 2: 1.9e-3}
+PAPER_CELLS = 384 * 192
+#: The control interval, D/U (Fan et al., Table 1: 16 steps of 0.0075 at 24 cells/D).
+ACTION_DT = cli.ACTION_INTERVAL
+
+
+def _number(name, value, **bounds) -> float:
+    return validate.number(name, value, error=SettingsError, **bounds)
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings(SettingsBase):
+    """Every setting of a flow-control training run (frozen; stored in the manifest).
+
+    Defaults: the paper's simulation task (Table 1, preset ``paper``, eps_max 5, TD3
+    with 2 x 256, lr 1e-4, batch 512, gamma 0.99, 1000 critic updates per episode,
+    N(0, 0.1^2) exploration), case III's reward -sgn(Cd) Cd^2 without the filter, as
+    the published simulation ran; 10 episodes, 1 seed. ``case`` (I, II, III) sets
+    ``reward`` and ``filter`` as the paper's cases do.
+
+    The flow: ``preset`` at ``cells_per_d`` with ``re``, ``domain`` (length, height in
+    D), ``immersion`` (None: the preset's) and ``dt`` (None:
+    :func:`experiments.cli.default_dt`; a given one must divide the 0.12 D/U control
+    interval into whole steps). The late window, over which every per-episode number
+    is averaged, is ``t >= t_start + t_settle`` up to ``t_end``.
+
+    Checked on construction, before anything is computed: the types (the base), the
+    ranges, the flow (its own checks), ``t_start`` on the wake's time grid (at least
+    one step), a late window holding at least one action, a batch the run can fill
+    (``batch_size`` <= ``episodes`` x actions per episode).
+    """
+
+    preset: str = "paper"
+    cells_per_d: int = 24
+    re: float | None = None
+    domain: tuple[float, ...] | None = None  # (length, height) in D
+    immersion: str | None = None
+    dt: float | None = None  # None: default_dt at this resolution
+    projections: int = 2
+    t_start: float = 80.0
+    t_end: float = 130.0
+    t_settle: float = 5.0  # the late window: t >= t_start + t_settle
+    reward: str = "drag"
+    filter: str = "none"
+    case: str | None = None
+    sensor_noise: float = 0.0
+    eps_max: float = 5.0
+    one_action: bool = False  # power task: eps1 = -eps2
+    cd0: float | None = None  # power reward's Cd0; None: measured
+    c_f: float | None = None  # None: 0.027 / Re_d^(1/7) at the flow's Re
+    episodes: int = 10
+    seeds: int = 1
+    seed: int = 0
+    eval_every: int | None = None
+    chunk: int | None = None  # actions per compiled call; None: automatic
+    learning_rate: float = 1e-4
+    batch_size: int = 512
+    hidden: tuple[int, ...] = (256, 256)
+    updates: int = 1000
+    explore_std: float = 0.1
+    gamma: float = 0.99
+    tau: float = 0.005
+    target_noise: float = 0.2
+    noise_clip: float = 0.5
+    capacity: int | None = None  # None: every transition of the run (<= 1e6)
+
+    def check(self) -> None:
+        from jaxflow.bodies import IMMERSIONS
+        from jaxflow.wake import HISTORY
+
+        if self.case is not None:
+            validate.choice("case", self.case, tuple(CASES), error=SettingsError)
+            for k, v in CASES[self.case].items():
+                self._set(k, v)
+        validate.choice("preset", self.preset, PRESETS, error=SettingsError)
+        validate.choice("reward", self.reward, REWARDS, error=SettingsError)
+        validate.choice("filter", self.filter, FILTERS, error=SettingsError)
+        validate.integer(
+            "cells_per_d",
+            self.cells_per_d,
+            minimum=MIN_CELLS_PER_D,
+            error=SettingsError,
+        )
+        if self.re is not None:
+            _number("re", self.re, low=0, low_open=True)
+        if self.domain is not None:
+            if len(self.domain) != 2:
+                raise SettingsError(
+                    f"domain must be (length, height), got {list(self.domain)}"
+                )
+            for v in self.domain:
+                _number("domain", v, low=0, low_open=True)
+        if self.immersion is not None:
+            validate.choice(
+                "immersion", self.immersion, IMMERSIONS, error=SettingsError
+            )
+        if self.dt is not None:
+            _number("dt", self.dt, low=0, low_open=True)
+        validate.choice("projections", self.projections, (1, 2), error=SettingsError)
+        _number("t_start", self.t_start, low=0, low_open=True)
+        if not self.t_end > self.t_start:
+            raise SettingsError(
+                f"t_end must be after t_start = {self.t_start:g}, got {self.t_end:g}"
+            )
+        _number("t_settle", self.t_settle, low=0)
+        _number("sensor_noise", self.sensor_noise, low=0)
+        if not 0 < self.eps_max <= 5.0:
+            raise SettingsError(
+                f"eps_max must be in (0, 5] (the flows' largest rotation rate, against "
+                f"which the time step is checked), got {self.eps_max:g}"
+            )
+        if self.c_f is not None:
+            _number("c_f", self.c_f, low=0)
+        for name in ("episodes", "seeds", "updates", "batch_size"):
+            validate.integer(name, getattr(self, name), minimum=1, error=SettingsError)
+        validate.integer("seed", self.seed, minimum=0, error=SettingsError)
+        for name in ("eval_every", "chunk", "capacity"):
+            if getattr(self, name) is not None:
+                validate.integer(
+                    name, getattr(self, name), minimum=1, error=SettingsError
+                )
+        if not self.hidden or any(w < 1 for w in self.hidden):
+            raise SettingsError(
+                f"hidden must be a non-empty sequence of positive integers, got "
+                f"{list(self.hidden)}"
+            )
+        _number("learning_rate", self.learning_rate, low=0, low_open=True)
+        _number("gamma", self.gamma, low=0, high=1)
+        _number("tau", self.tau, low=0, low_open=True, high=1)
+        for name in ("explore_std", "target_noise", "noise_clip"):
+            _number(name, getattr(self, name), low=0)
+        if self.reward == "power" and not self.one_action:
+            # eta's spin power assumes eps1 = -eps2 (Fan et al., Sec. 3.2)
+            raise SettingsError("reward 'power' needs one_action=True (eps1 = -eps2)")
+        # -- what the flow makes of them ------------------------------------------
+        flow = self.flow_config()
+        steps = cli.steps_per_interval(flow.dt, ACTION_DT)
+        if steps > HISTORY:
+            raise SettingsError(
+                f"dt = {flow.dt:g} makes a control interval {steps} steps; the "
+                f"cached wake keeps the forces of {HISTORY} (dt >= "
+                f"{ACTION_DT / HISTORY:g})"
+            )
+        if round(self.t_start / flow.dt) < 1:
+            raise SettingsError(
+                f"t_start = {self.t_start:g} is below one time step (dt = "
+                f"{flow.dt:g}): the developed wake exists at whole steps n dt, n >= 1"
+            )
+        task = self.task()
+        n = task.n_actions
+        times = self.t_start + task.action_dt * np.arange(1, n + 1)
+        late = self.t_start + self.t_settle
+        if not (times >= late - 1e-9).any():
+            raise SettingsError(
+                f"no late window: the episode ends at t_end = {self.t_end:g} D/U, "
+                f"before t_start + t_settle = {late:g} where the late-window averages "
+                f"begin; give a later t_end (--t-end > {late:g}) or a shorter "
+                f"t_settle (--t-settle < {self.t_end - self.t_start:g})"
+            )
+        if self.batch_size > self.episodes * n:
+            raise SettingsError(
+                f"batch_size {self.batch_size} is more than the run will ever store: "
+                f"{self.episodes} episode(s) x {n} actions = {self.episodes * n} "
+                "transitions, so the critic would never update; give a batch <= "
+                f"{self.episodes * n} (--batch) or more episodes"
+            )
+
+    # -- what the settings build --------------------------------------------------
+    @property
+    def command(self) -> str:
+        """The command whose run folders hold runs of these settings."""
+        return POWER_COMMAND if self.reward == "power" else DRAG_COMMAND
+
+    @property
+    def t_late(self) -> float:
+        """Where the late window begins, D/U."""
+        return self.t_start + self.t_settle
+
+    def flow_changes(self) -> dict:
+        """The ``FlowConfig`` changes of the flow options (the preset's others)."""
+        return {
+            "cells_per_d": self.cells_per_d,
+            "projections": self.projections,
+            **cli.flow_options(self),
+        }
+
+    @property
+    def time_step(self) -> float:
+        """``dt``, or :func:`experiments.cli.default_dt` at this resolution and these
+        flow options."""
+        if self.dt is not None:
+            return self.dt
+        from jaxflow.config import PRESETS as FLOWS
+
+        return cli.default_dt(
+            FLOWS[self.preset], self.flow_changes(), interval=ACTION_DT
+        )
+
+    def flow_config(self):
+        from jaxflow.config import PRESETS as FLOWS
+
+        try:
+            return FLOWS[self.preset](**self.flow_changes(), dt=self.time_step)
+        except ValueError as err:
+            raise SettingsError(str(err).strip().splitlines()[0]) from None
+
+    def task(self):
+        from jaxflow.envs.cylinders import CylinderTask
+
+        flow = self.flow_config()
+        try:
+            return CylinderTask(
+                flow=flow,
+                steps_per_action=int(round(ACTION_DT / flow.dt)),
+                t_start=self.t_start,
+                t_end=self.t_end,
+                one_action=self.one_action,
+            )
+        except ValueError as err:
+            raise SettingsError(str(err).strip().splitlines()[0]) from None
+
+    def buffer_capacity(self, n_actions: int) -> int:
+        """Transitions the replay buffer holds: every one of the run (<= 1e6), or
+        ``capacity``; at least a batch."""
+        capacity = self.capacity or min(10**6, self.episodes * n_actions)
+        return max(capacity, self.batch_size)
+
+    def memory(self) -> tuple[float, str]:
+        """Bytes the run will hold (an estimate) and what needs them: per seed the
+        replay buffer (obs, action, reward, next obs, two flags, float32), the flow
+        state (about 8 arrays of the grid) and the trainer's episode logs."""
+        task = self.task()
+        flow, n, a = task.flow, task.n_actions, task.action_dim
+        nx, ny = flow.grid.nx, flow.grid.ny
+        item = 8 if flow.dtype == "float64" else 4
+        capacity = self.buffer_capacity(n)
+        buffer = capacity * (2 + a + 1 + 2 + 2) * 4
+        state = nx * ny * 8 * item
+        logs = 2 * n * (4 + 2 * a + 2) * 4  # device chunks and the host copy
+        per_seed = buffer + state + logs
+        what = (
+            f"{self.seeds} seeds x (replay buffer of {capacity} transitions "
+            f"{buffer / 2**20:.2f} MiB + flow state {nx} x {ny} x 8 arrays "
+            f"{state / 2**20:.2f} MiB + logs {logs / 2**20:.2f} MiB)"
+        )
+        return float(self.seeds * per_seed), what
+
+    def check_memory(self) -> None:
+        """Refuse (``runs.RunError``, with the numbers) a run that needs more memory
+        than the machine has, before anything is allocated."""
+        runs.check_memory(*self.memory())
+
+    def auto_chunk(self, n_actions: int, steps_per_action: int) -> int:
+        """Actions per compiled call: about ``CHUNK_BUDGET_S`` of solver work for all
+        seeds, spread evenly over the episode."""
+        if self.chunk is not None:
+            return min(self.chunk, n_actions)
+        flow = self.flow_config()
+        cells = flow.grid.nx * flow.grid.ny
+        per_action = (
+            STEP_COST_S[self.projections]
+            * steps_per_action
+            * self.seeds
+            * cells
+            / PAPER_CELLS
+        )
+        per_chunk = max(1, int(CHUNK_BUDGET_S / per_action))
+        n_chunks = math.ceil(n_actions / per_chunk)
+        return math.ceil(n_actions / n_chunks)
+
+
+#: The command-line option (``argparse`` dest) of each setting, for a run folder made
+#: through :func:`experiments.flow_control.run` with a path, so that the command's
+#: ``--resume DIR`` takes it.
+OPTION_OF = {
+    "preset": "preset",
+    "cells_per_d": "cells_per_d",
+    "re": "re",
+    "domain": "domain",
+    "immersion": "immersion",
+    "dt": "dt",
+    "projections": "projections",
+    "t_start": "t_start",
+    "t_end": "t_end",
+    "t_settle": "t_settle",
+    "sensor_noise": "sensor_noise",
+    "eps_max": "eps_max",
+    "episodes": "episodes",
+    "seeds": "seeds",
+    "seed": "seed",
+    "eval_every": "eval_every",
+    "chunk": "chunk",
+    "updates": "updates",
+    "learning_rate": "lr",
+    "batch_size": "batch",
+    "hidden": "hidden",
+    "explore_std": "explore_std",
+}
+
+
+def options_of(settings: Settings, reference=None) -> dict:
+    """The command-line options that rebuild ``settings`` (the manifest's
+    ``options`` of a run made by :func:`experiments.flow_control.run` from a path)."""
+    out = {dest: getattr(settings, name) for name, dest in OPTION_OF.items()}
+    out["hidden"] = list(settings.hidden)
+    out["reference"] = (
+        str(reference) if isinstance(reference, str | os.PathLike) else None
+    )
+    if settings.reward == "power":
+        out.update(cd0=settings.cd0, c_f=settings.c_f, filter=settings.filter)
+    else:
+        custom = settings.case is None
+        out.update(
+            case=settings.case,
+            reward=settings.reward if custom else None,
+            filter=settings.filter if custom else None,
+        )
+    return out
+
+
+def manifest_extra(settings: Settings) -> dict:
+    """What a manifest records of the flow and the task beside the settings."""
+    task = settings.task()
+    return {
+        "flow": task.flow.to_dict(),
+        "task": {
+            "n_actions": task.n_actions,
+            "steps_per_action": task.steps_per_action,
+            "action_dt": task.action_dt,
+            "t_late": settings.t_late,
+        },
+    }
