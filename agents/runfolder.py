@@ -581,9 +581,12 @@ def _like(template, value):
 def check_settings_match(run: Run, settings: dict, *, free: Iterable[str] = ()) -> None:
     """The settings rebuilt from the stored options must equal the stored settings
     (a default changed between versions would otherwise change a resumed run);
-    ``free`` names settings that may differ (where the folder is, how much to log)."""
+    settings the manifest lacks (added since) are not compared; ``free`` names
+    settings that may differ (where the folder is, how much to log)."""
     stored, now = run.settings, json_value(settings)
-    for k in sorted((set(stored) | set(now)) - set(free)):
+    # A setting added since the run was made is not in its manifest: it takes its
+    # default, which is the behaviour the run had (a new setting defaults to it).
+    for k in sorted(set(stored) - set(free)):
         if stored.get(k) != now.get(k):
             raise RunError(
                 f"--resume {run.path}: setting {k!r} is {_show(stored.get(k))} in the "

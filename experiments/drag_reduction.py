@@ -38,6 +38,7 @@ import os
 import sys
 
 from experiments import cli, runs
+from experiments.flow_settings import FILTER_STARTS
 
 COMMAND = "experiments.drag_reduction"
 #: Options that may differ on ``--resume`` (how the run is executed, not what).
@@ -81,6 +82,13 @@ def add_common_arguments(
         type=float,
         default=0.0,
         help="std of Gaussian noise added to the observed (Cd, Cl)",
+    )
+    g.add_argument(
+        "--filter-start",
+        choices=FILTER_STARTS,
+        default="x0",
+        help="where the Kalman estimate starts each episode: x0 = 0 (the published "
+        "code's) or the episode's first observation",
     )
     g.add_argument(
         "--eps-max", type=float, default=5.0, help="largest rotation rate (<= 5)"
@@ -194,6 +202,7 @@ def common_settings(args) -> dict:
         t_end=args.t_end,
         t_settle=args.t_settle,
         sensor_noise=args.sensor_noise,
+        filter_start=args.filter_start,
         eps_max=args.eps_max,
         episodes=args.episodes,
         seeds=args.seeds,

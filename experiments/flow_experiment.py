@@ -75,7 +75,8 @@ class Experiment:
         flow_params = env_params(s, base.default_params, self.cd0)
         if s.filter == "kalman":
             env = KalmanFilterObservation(base)
-            self.env_params = FilteredParams(env=flow_params, kf=KalmanParams())
+            kf = KalmanParams(from_first=float(s.filter_start == "first-observation"))
+            self.env_params = FilteredParams(env=flow_params, kf=kf)
         else:
             env = base
             self.env_params = flow_params

@@ -40,6 +40,11 @@ def _number(name, value, **bounds) -> float:
     return validate.number(name, value, error=SettingsError, **bounds)
 
 
+#: Where the Kalman estimate starts each episode: the published code's x0 = 0, or the
+#: episode's first observation.
+FILTER_STARTS = ("x0", "first-observation")
+
+
 @dataclasses.dataclass(frozen=True)
 class Settings(SettingsBase):
     """Every setting of a flow-control training run (frozen; stored in the manifest).
@@ -76,6 +81,7 @@ class Settings(SettingsBase):
     filter: str = "none"
     case: str | None = None
     sensor_noise: float = 0.0
+    filter_start: str = "x0"  # the Kalman estimate's start: FILTER_STARTS
     eps_max: float = 5.0
     one_action: bool = False  # power task: eps1 = -eps2
     cd0: float | None = None  # power reward's Cd0; None: measured
@@ -136,6 +142,14 @@ class Settings(SettingsBase):
             )
         _number("t_settle", self.t_settle, low=0)
         _number("sensor_noise", self.sensor_noise, low=0)
+        validate.choice(
+            "filter_start", self.filter_start, FILTER_STARTS, error=SettingsError
+        )
+        if self.filter_start != "x0" and self.filter != "kalman":
+            raise SettingsError(
+                f"filter_start {self.filter_start!r} needs the Kalman filter "
+                f"(filter 'kalman' or case I/III), got filter {self.filter!r}"
+            )
         if not 0 < self.eps_max <= 5.0:
             raise SettingsError(
                 f"eps_max must be in (0, 5] (the flows' largest rotation rate, against "
@@ -316,6 +330,7 @@ OPTION_OF = {
     "t_end": "t_end",
     "t_settle": "t_settle",
     "sensor_noise": "sensor_noise",
+    "filter_start": "filter_start",
     "eps_max": "eps_max",
     "episodes": "episodes",
     "seeds": "seeds",

@@ -56,10 +56,14 @@ def settings_from_args(args) -> dict:
     """The three cases' settings (as dicts, the manifest's ``settings``), checked
     with everything checkable before computing."""
     from experiments.flow_control import Settings
+    from jaxflow.envs.cylinders import CASES
 
     cases = {}
     for case in CASE_ORDER:
-        s = Settings(**drag_reduction.common_settings(args), case=case)
+        common = drag_reduction.common_settings(args)
+        if CASES[case]["filter"] != "kalman":  # --filter-start: the filtered cases'
+            common["filter_start"] = "x0"
+        s = Settings(**common, case=case)
         cases[case_folder(case)] = s.to_dict()
     drag_reduction.check_before_computing(s, args)
     return cases

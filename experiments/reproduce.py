@@ -313,10 +313,33 @@ def ablation_parts(small, folder):
     )
     sweep = folder.parent / "sweep-paper" / "sweep"
     ref = ("--reference", str(sweep)) if (sweep / "summary.json").is_file() else ()
-    return [
+    parts = [
         Part(f"case-{c}", "experiments.drag_reduction", ("--case", c, *common, *ref))
         for c in ("I", "II", "III")
     ]
+    # The two suspected reasons the filter did not help in simulation, tested by
+    # runs: its restart from x0 = 0 every episode (case I started from the first
+    # observation), and its lag on a task whose optimum is a constant action (a
+    # noise level at which the noise costs more than the lag: cases I and II there).
+    loud = tuple("10" if a == noise else a for a in common)
+    parts += [
+        Part(
+            "case-I-first-observation",
+            "experiments.drag_reduction",
+            ("--case", "I", "--filter-start", "first-observation", *common, *ref),
+        ),
+        Part(
+            "case-I-noise-10",
+            "experiments.drag_reduction",
+            ("--case", "I", *loud, *ref),
+        ),
+        Part(
+            "case-II-noise-10",
+            "experiments.drag_reduction",
+            ("--case", "II", *loud, *ref),
+        ),
+    ]
+    return parts
 
 
 def ablation_tables(folder: pathlib.Path, parts: list[Part]) -> str:

@@ -29,6 +29,9 @@ class KalmanParams(NamedTuple):
     x0: float = 0.0
     p0: float = 1.0
     enabled: float = 1.0
+    # 1: the estimate starts at the episode's first measurement instead of x0 (the
+    # published code's x0 = 0 makes the filter lag from zero at every episode start)
+    from_first: float = 0.0
 
 
 class KalmanState(NamedTuple):
@@ -36,9 +39,14 @@ class KalmanState(NamedTuple):
     p: jnp.ndarray  # scalar variance shared by the channels
 
 
-def init(params: KalmanParams, n_channels: int = 2, dtype=jnp.float32) -> KalmanState:
-    """A fresh filter (start of an episode)."""
+def init(
+    params: KalmanParams, n_channels: int = 2, dtype=jnp.float32, first=None
+) -> KalmanState:
+    """A fresh filter (start of an episode): the estimate at ``x0``, or at the first
+    measurement ``first`` where ``params.from_first`` is 1."""
     x = jnp.full((n_channels,), params.x0, dtype)
+    if first is not None:
+        x = jnp.where(jnp.asarray(params.from_first) > 0, jnp.asarray(first, dtype), x)
     return KalmanState(x=x, p=jnp.asarray(params.p0, dtype))
 
 

@@ -31,6 +31,26 @@ def run(zs, params):
     return jax.lax.scan(body, state, jnp.asarray(zs, jnp.float32))
 
 
+def test_filter_started_from_the_first_observation():
+    """``from_first``: the estimate starts at the first measurement (no lag from 0
+    at the episode start); otherwise the same filter."""
+    zs = np.random.default_rng(1).normal(2.0, 3.0, size=(50, 2))
+    params = filters.KalmanParams(from_first=1.0)
+    state = filters.init(params, 2, first=zs[0])
+    np.testing.assert_allclose(np.asarray(state.x), zs[0], rtol=1e-6)
+    outs = []
+    for z in zs:
+        state, out = filters.update(state, z, params)
+        outs.append(np.asarray(out))
+    ref, _ = numpy_kalman(zs, x0=0.0)
+    expect, _ = numpy_kalman(zs, x0=zs[0])  # the same filter started at zs[0]
+    np.testing.assert_allclose(np.array(outs), np.array(expect), rtol=1e-5, atol=1e-5)
+    assert not np.allclose(np.array(outs)[:5], ref[:5], atol=0.1)  # x0 = 0 lags
+    # off by default: the first measurement is ignored by init
+    plain = filters.init(filters.KalmanParams(), 2, first=zs[0])
+    np.testing.assert_array_equal(np.asarray(plain.x), np.zeros(2))
+
+
 def test_filter_matches_numpy_reference():
     zs = np.random.default_rng(0).normal(1.2, 3.0, size=(300, 2))
     _, out = jax.jit(run)(zs, filters.KalmanParams())
@@ -61,7 +81,7 @@ def test_filter_vmaps_over_constants():
     zs = np.random.default_rng(2).normal(size=(50, 2))
     params = filters.KalmanParams(q=jnp.array([0.25, 1.0]), r=jnp.array([11.0, 2.0]))
     _, out = jax.vmap(
-        run, in_axes=(None, filters.KalmanParams(0, 0, None, None, None))
+        run, in_axes=(None, filters.KalmanParams(0, 0, None, None, None, None))
     )(zs, params)
     for k, (q, r) in enumerate([(0.25, 11.0), (1.0, 2.0)]):
         ref, _ = numpy_kalman(zs, q=q, r=r)

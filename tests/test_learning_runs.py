@@ -67,13 +67,16 @@ def no_compute(monkeypatch):
     import jaxflow.wake
     from experiments import static_sweep
 
-    forbid(monkeypatch, [
-        (flow_control, "Experiment"),
-        (agents.trainer, "make_trainer"),
-        (jaxflow.wake, "developed_wake"),
-        (jaxflow.envs.cylinders, "make_cylinder_env"),
-        (static_sweep, "make_batch_runner"),
-    ])
+    forbid(
+        monkeypatch,
+        [
+            (flow_control, "Experiment"),
+            (agents.trainer, "make_trainer"),
+            (jaxflow.wake, "developed_wake"),
+            (jaxflow.envs.cylinders, "make_cylinder_env"),
+            (static_sweep, "make_batch_runner"),
+        ],
+    )
 
 
 def refused(main, argv, message, capsys):
@@ -471,3 +474,36 @@ def test_an_ablation_case_folder_deleted_is_named(tmp_path, capsys, no_compute):
         "case-I/config.json is missing",
         capsys,
     )
+
+
+def test_filter_start_needs_the_filter_and_reaches_the_filter(capsys, cache):
+    """``--filter-start first-observation``: refused without the Kalman filter (one
+    line, before computing); with case I the built environment's filter carries it,
+    and its first observation is the raw first measurement (no lag from x0 = 0)."""
+    import jax
+
+    from experiments import drag_reduction
+    from experiments.flow_control import Settings
+    from experiments.flow_experiment import Experiment
+
+    with pytest.raises(SystemExit) as stop:
+        drag_reduction.main(["--filter-start", "first-observation", "--no-progress"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs the Kalman filter" in err[0]
+    s = Settings(
+        case="I",
+        filter_start="first-observation",
+        cells_per_d=8,
+        t_start=1.0,
+        t_end=2.0,
+        t_settle=0.75,
+        batch_size=8,
+        updates=2,
+        hidden=(8,),
+    )
+    exp = Experiment(s, progress=False)
+    assert float(exp.env_params.kf.from_first) == 1.0
+    obs, state = exp.env.reset(jax.random.key(0), exp.env_params)
+    np.testing.assert_allclose(np.asarray(state.kf.x), np.asarray(obs), rtol=1e-6)
+    assert np.abs(np.asarray(obs)).max() > 0.1  # not the x0 = 0 start

@@ -42,7 +42,7 @@ class KalmanFilterObservation:
     def reset(self, key, params: FilteredParams | None = None):
         params = self.default_params if params is None else params
         obs, state = self.env.reset(key, params.env)
-        kf = filters.init(params.kf, obs.shape[-1], obs.dtype)
+        kf = filters.init(params.kf, obs.shape[-1], obs.dtype, first=obs)
         kf, out = filters.update(kf, obs, params.kf)
         return out, FilteredState(state, kf)
 
