@@ -209,10 +209,15 @@ def sweep_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     return text
 
 
+def _sweep_of(folder: pathlib.Path, preset: str) -> tuple[str, ...]:
+    """``--reference`` to the study's sweep of ``preset``, once it exists."""
+    sweep = folder.parent / f"sweep-{preset}" / "sweep"
+    return ("--reference", str(sweep)) if (sweep / "summary.json").is_file() else ()
+
+
 def main_parts(preset: str):
     def parts(small, folder):
         s = size(small)
-        sweep = folder.parent / f"sweep-{preset}" / "sweep"
         argv = [
             "--preset",
             preset,
@@ -224,9 +229,8 @@ def main_parts(preset: str):
             "1",
             *s.flow,
             *s.episode,
+            *_sweep_of(folder, preset),
         ]
-        if (sweep / "summary.json").is_file():
-            argv += ["--reference", str(sweep)]
         return [Part("td3", "experiments.drag_reduction", tuple(argv))]
 
     return parts
@@ -266,7 +270,6 @@ def main_tables(folder: pathlib.Path, parts: list[Part]) -> str:
 
 def power_parts(small, folder):
     s = size(small)
-    sweep = folder.parent / "sweep-paper" / "sweep"
     argv = [
         "--preset",
         "paper",
@@ -276,9 +279,8 @@ def power_parts(small, folder):
         str(s.episodes),
         *s.flow,
         *s.episode,
+        *_sweep_of(folder, "paper"),
     ]
-    if (sweep / "summary.json").is_file():
-        argv += ["--reference", str(sweep)]
     return [Part("td3", "experiments.power_gain", tuple(argv))]
 
 
@@ -311,8 +313,7 @@ def ablation_parts(small, folder):
         *s.flow,
         *s.episode,
     )
-    sweep = folder.parent / "sweep-paper" / "sweep"
-    ref = ("--reference", str(sweep)) if (sweep / "summary.json").is_file() else ()
+    ref = _sweep_of(folder, "paper")
     parts = [
         Part(f"case-{c}", "experiments.drag_reduction", ("--case", c, *common, *ref))
         for c in ("I", "II", "III")
@@ -395,12 +396,6 @@ def pendulum_tables(folder: pathlib.Path, parts: list[Part]) -> str:
         ],
     )
     return text
-
-
-def _sweep_of(folder: pathlib.Path, preset: str) -> tuple[str, ...]:
-    """``--reference`` to the study's sweep of ``preset``, once it exists."""
-    sweep = folder.parent / f"sweep-{preset}" / "sweep"
-    return ("--reference", str(sweep)) if (sweep / "summary.json").is_file() else ()
 
 
 def gradient_static_parts(small, folder):
