@@ -18,7 +18,7 @@ paper's published server works unchanged:
 What this server does differently from the published one, on purpose:
 
 * Every bad payload or call in the wrong order is an XML-RPC fault that names what
-  was wrong (``jaxflow.rpc`` codes): the published client, on any failure, silently
+  was wrong (``jaxflow.tank.rpc`` codes): the published client, on any failure, silently
   applied zero rotation, so a silent default here would corrupt a tow unnoticed.
 * ``train`` stores the episode and returns at once; the critic updates run in a
   background thread, and the next ``start_episode`` (or ``save``, ``init``,
@@ -76,7 +76,7 @@ from agents import buffer as replay
 from agents import checkpoint, runfolder
 from agents.runfolder import MANIFEST, RunError
 from agents.td3 import TD3Config, TD3Params, make_td3
-from jaxflow import filters, rpc
+from jaxflow import filters
 from jaxflow.envs.cylinders import (
     CASES,
     FILTERS,
@@ -87,6 +87,8 @@ from jaxflow.envs.cylinders import (
     reward,
     skin_friction_coefficient,
 )
+from jaxflow.tank import calibration as sensor
+from jaxflow.tank import protocol, rpc
 
 log = logging.getLogger("agents.serve")
 
@@ -108,7 +110,11 @@ METRICS_FIELDS = (
     "return", "critic_loss", "wall_s",
 )
 
-BAD_ARGUMENT, WRONG_STATE, INTERNAL = rpc.BAD_ARGUMENT, rpc.WRONG_STATE, rpc.INTERNAL
+BAD_ARGUMENT, WRONG_STATE, INTERNAL = (
+    protocol.BAD_ARGUMENT,
+    protocol.WRONG_STATE,
+    protocol.INTERNAL,
+)
 # Java's Float.toString and Python's repr both fit this; no "NaN", "Infinity",
 # whitespace, underscores or non-ASCII digits.
 _NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
@@ -290,13 +296,6 @@ def format_action(action: np.ndarray) -> str:
     return "_".join(repr(float(a)) for a in action)
 
 
-def _tank_surrogate():
-    # Imported on first use: the string (simulation) mode needs no calibration.
-    from jaxflow.envs import tank_surrogate
-
-    return tank_surrogate
-
-
 class _Programs(NamedTuple):
     td3: Any
     policy_step: Any
@@ -358,8 +357,8 @@ class AgentServer:
     """Protocol A's agent, usable in-process; :func:`make_server` serves it.
 
     Public methods are the protocol's (same names, arguments and returns); each
-    raises an ``xmlrpc.client.Fault`` (codes of ``jaxflow.rpc``) that names what was
-    wrong. Also: :meth:`wait` (join a running training), :meth:`close`,
+    raises an ``xmlrpc.client.Fault`` (codes of ``jaxflow.tank.protocol``) that names
+    what was wrong. Also: :meth:`wait` (join a running training), :meth:`close`,
     :meth:`status` and the read-only properties ``episode`` (episodes trained),
     ``buffer_size`` and ``run_dir``.
 
@@ -383,7 +382,7 @@ class AgentServer:
         self._facts = facts
         if self._calibration is None and config.calibration is not None:
             # load_calibration raises a ValueError naming the file if it is bad.
-            self._calibration = _tank_surrogate().load_calibration(config.calibration)
+            self._calibration = sensor.load_calibration(config.calibration)
         if self._calibration is not None:
             if self._calibration.shape != (6, 6) or not np.isfinite(
                     self._calibration).all():
@@ -392,7 +391,7 @@ class AgentServer:
                     f"{self._calibration.shape}"
                 )
             if self._facts is None:
-                self._facts = _tank_surrogate().TankFacts()
+                self._facts = protocol.TankFacts()
         # The folder is checked before anything is built, written once it is.
         if resume:
             stored = open_run_dir(self._run_dir)
@@ -520,10 +519,10 @@ class AgentServer:
             )
 
     def _convert(self, volts: np.ndarray, tare: np.ndarray | None) -> np.ndarray:
-        """Voltages -> ``(cl, cd)`` through the calibration (tank_surrogate)."""
+        """Voltages -> ``(cl, cd)`` through ``jaxflow.tank.calibration``."""
         self._need_calibration()
         try:
-            coeffs = _tank_surrogate().volts_to_coefficients(
+            coeffs = sensor.volts_to_coefficients(
                 volts, self._calibration, self._facts, tare=tare)
         except ValueError as err:
             raise rpc.fault(BAD_ARGUMENT, f"bad voltage list: {err}") from err
@@ -1083,7 +1082,7 @@ def facts_from_args(args):
     """The rig's facts for the voltage mode: DESIGN.md's tank, with ``--rho``,
     ``--speed``, ``--diameter`` and ``--span`` where given (ValueError if bad)."""
     given = {"rho": args.rho, "U": args.speed, "D": args.diameter, "L": args.span}
-    facts = _tank_surrogate().TankFacts()
+    facts = protocol.TankFacts()
     return facts.replace(**{k: v for k, v in given.items() if v is not None})
 
 

@@ -84,8 +84,8 @@ def protocol_t(steps: int) -> dict:
 
     from agents.td3 import TD3Config, TD3Params
     from agents.trainer import TrainConfig, make_trainer, precompile
-    from jaxflow.envs import tank_emulator as te
-    from jaxflow.envs.tank import make_tank_env
+    from jaxflow.tank import emulator as te
+    from jaxflow.tank.env import make_tank_env
 
     serving = te.serve(te.TankEmulator(lockstep=True, watchdog_s=30.0))
     try:
@@ -115,13 +115,16 @@ def protocol_t(steps: int) -> dict:
 
 def protocol_a(requests: int) -> dict:
     from agents import serve
-    from jaxflow import rpc
-    from jaxflow.envs import tank_surrogate as ts
+    from jaxflow.tank import calibration as tcal
+    from jaxflow.tank import protocol as tp
+    from jaxflow.tank import rpc
 
-    cal = ts.example_calibration()
-    facts = ts.TankFacts()
-    volts = ts.coefficients_to_volts(np.tile([1.0, 0.1], (facts.n_daq, 1)), cal, facts)
-    tare = ts.coefficients_to_volts(np.zeros((facts.n_daq, 2)), cal, facts)
+    cal = tcal.example_calibration()
+    facts = tp.TankFacts()
+    volts = tcal.coefficients_to_volts(
+        np.tile([1.0, 0.1], (facts.n_daq, 1)), cal, facts
+    )
+    tare = tcal.coefficients_to_volts(np.zeros((facts.n_daq, 2)), cal, facts)
     out = {}
     with tempfile.TemporaryDirectory() as run_dir:
         agent = serve.AgentServer(

@@ -521,13 +521,13 @@ EMULATOR_BANNER = "tank emulator listening on "
 
 @contextlib.contextmanager
 def emulator(options: tuple[str, ...], timeout: float = 120.0):
-    """``python -m jaxflow.envs.tank_emulator --port 0 OPTIONS`` for the part's
+    """``python -m jaxflow.tank --port 0 OPTIONS`` for the part's
     duration; yields its address."""
     import selectors
     import subprocess
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "jaxflow.envs.tank_emulator", "--port", "0", *options],
+        [sys.executable, "-m", "jaxflow.tank", "--port", "0", *options],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,

@@ -7,7 +7,7 @@ cases (``jaxflow.envs.cylinders.CASES``; I: reward -sgn(Cd) Cd^2 - 0.1 Cl^2 on
 Kalman-filtered forces; II: the same unfiltered; III: -sgn(Cd) Cd^2 filtered) and the
 power-gain task (eta, one action eps2 = -eps1, N(0, 0.01^2) exploration). The agent
 and its trainer are the main job's (``agents.trainer``); the environment is
-:class:`jaxflow.envs.tank.TankEnv`.
+:class:`jaxflow.tank.env.TankEnv`.
 
 The run folder follows the one run protocol (``experiments.runs``): ``config.json``
 (the manifest: command, settings, the tank's facts, the link, the measured Cd0, the
@@ -202,12 +202,12 @@ def reference(settings: TankSettings, facts: dict) -> dict:
         "best": {"cd": PAPER_TANK["cd_star"], "eps1": -eps_max, "eps2": eps_max},
     }
     if settings.reference == "surrogate":
-        from jaxflow.envs import tank_surrogate as sur
+        from jaxflow.tank import surrogate as ts
 
-        cd0, _ = sur.static_coefficients(0.0, 0.0)
-        cd_star, _ = sur.static_coefficients(-1.0, 1.0)
+        cd0, _ = ts.static_coefficients(0.0, 0.0)
+        cd_star, _ = ts.static_coefficients(-1.0, 1.0)
         s = np.linspace(0.0, 1.0, 21)
-        eta = np.asarray(sur.static_eta(s), float)
+        eta = np.asarray(ts.static_eta(s), float)
         i = int(np.argmax(eta))
         ref.update(
             source="surrogate's static map",
@@ -224,10 +224,10 @@ class TankUnreachable(RuntimeError):
 
 
 def connect(link: TankLink, settings: TankSettings, *, token=None, on_step=None):
-    """The :class:`jaxflow.envs.tank.TankEnv` at ``link.url`` (one ``tank.info``
+    """The :class:`jaxflow.tank.env.TankEnv` at ``link.url`` (one ``tank.info``
     call); :class:`TankUnreachable` if nothing answers, :class:`SettingsError` if
     what answers is not a protocol T1 tank."""
-    from jaxflow.envs.tank import TankLinkLost, make_tank_env
+    from jaxflow.tank.env import TankLinkLost, make_tank_env
 
     try:
         return make_tank_env(
@@ -241,7 +241,7 @@ def connect(link: TankLink, settings: TankSettings, *, token=None, on_step=None)
         why = str(err).split(" (", 1)[-1].split(");", 1)[0]
         raise TankUnreachable(
             f"no tank answers at {link.url} ({why}); start the tank (or "
-            "python -m jaxflow.envs.tank_emulator) and try again"
+            "python -m jaxflow.tank) and try again"
         ) from None
     except ValueError as err:
         raise SettingsError(f"--tank {link.url}: {err}") from None
@@ -412,7 +412,7 @@ def run_seed(
     that many of its episodes. Returns the state."""
     from agents import checkpoint
     from agents.trainer import restore_state, train_loop
-    from jaxflow.envs.tank import TankAborted
+    from jaxflow.tank.env import TankAborted
 
     s = exp.settings
     seed_dir = run.path / f"seed-{k}"

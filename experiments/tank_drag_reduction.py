@@ -1,6 +1,6 @@
 """TD3 learns to cut the drag (or to maximise the power gain) in a towing tank.
 
-    python -m jaxflow.envs.tank_emulator --port 8100 --speedup 20 &   # or a real tank
+    python -m jaxflow.tank --port 8100 --speedup 20 &   # or a real tank
     python -m experiments.tank_drag_reduction --tank http://127.0.0.1:8100/ \\
         --episodes 10 --run-dir runs/tank-case-I
     python -m experiments.tank_drag_reduction --tank URL --case II --seeds 5 ...
@@ -212,7 +212,7 @@ def tank_failures() -> tuple[type[BaseException], ...]:
     """What a run on the tank reports with :func:`tank_failure`: no tank at the URL
     before the run starts, a failed tow, a lost connection."""
     from experiments.tank_control import TankUnreachable
-    from jaxflow.envs.tank import TankError
+    from jaxflow.tank.env import TankError
 
     return (TankUnreachable, TankError, ConnectionError, OSError)
 

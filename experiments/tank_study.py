@@ -1,6 +1,6 @@
 """The paper's tank experiments in one go: cases I, II, III and the power task.
 
-    python -m jaxflow.envs.tank_emulator --port 8101 --lockstep --speedup 10 \\
+    python -m jaxflow.tank --port 8101 --lockstep --speedup 10 \\
         --reset-s 40 --sensor-noise 1.0 &
     python -m experiments.tank_study --tank http://127.0.0.1:8101/ --seeds 5 \\
         --episodes 12 --run-dir runs/tank-study

@@ -1,5 +1,5 @@
 """A minimal in-process protocol T tank with scripted faults, for the tank
-environment's tests (the full emulator is ``jaxflow.envs.tank_emulator``).
+environment's tests (the full emulator is ``jaxflow.tank``).
 
 Lockstep: every ``tank.step`` advances one control interval at once. The forces are
 a known function of the command (``cd = 1 - 0.3 (a2 - a1) / 2``, ``cl = 0.1 (a1 +
@@ -11,7 +11,7 @@ arrives after its tick.
 
 import threading
 
-from jaxflow import rpc
+from jaxflow.tank import protocol, rpc
 
 
 class FakeTank:
@@ -32,20 +32,22 @@ class FakeTank:
 
     def start_episode(self):
         if self.state == "towing":
-            raise rpc.fault(rpc.WRONG_STATE, "state 'towing': a tow is running")
+            raise rpc.fault(protocol.WRONG_STATE, "state 'towing': a tow is running")
         self.state, self.t = "towing", 0.0
         self.episode += 1
         return {"episode": self.episode}
 
     def step(self, a1, a2):
         if self.state != "towing":
-            raise rpc.fault(rpc.WRONG_STATE, f"state {self.state!r}")
+            raise rpc.fault(protocol.WRONG_STATE, f"state {self.state!r}")
         self.steps += 1
         live_step = round((self.t - self.still_s) * self.hz) + 1
         if self.t >= self.still_s - 1e-9:
             if self.abort_at == (self.episode, live_step):
                 self.state = "aborted"
-                raise rpc.fault(rpc.ABORTED, "aborted by the watchdog: 0.31 s silent")
+                raise rpc.fault(
+                    protocol.ABORTED, "aborted by the watchdog: 0.31 s silent"
+                )
             self.commands.append((self.episode, self.t, a1, a2))
         else:
             a1 = a2 = 0.0

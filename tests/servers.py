@@ -47,8 +47,11 @@ class Served:
             text=True,
         )
         self.url = None
+        self._log_text = ""
 
     def stderr(self) -> str:
+        if self.log.closed:
+            return self._log_text
         self.log.flush()
         self.log.seek(0)
         return self.log.read()
@@ -60,10 +63,10 @@ class Served:
             line = self.proc.stdout.readline() if sel.select(timeout) else ""
             sel.close()
             if not line.startswith(self.banner):
-                self.close()
+                self.close()  # the log outlives close() for this message
                 raise AssertionError(
                     f"no {self.banner!r} line ({line!r}); stderr:\n"
-                    f"{self.stderr()[-3000:]}"
+                    f"{self._log_text[-3000:]}"
                 )
             self.url = line.split()[-1]
             self.port = int(self.url.rsplit(":", 1)[1].strip("/"))
@@ -85,7 +88,9 @@ class Served:
                 self.proc.wait(10)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
-        self.log.close()
+        if not self.log.closed:
+            self._log_text = self.stderr()
+            self.log.close()
 
     def __enter__(self):
         return self.ready()
@@ -95,9 +100,9 @@ class Served:
 
 
 def emulator(*args, env=None, log_path=None) -> Served:
-    """``python -m jaxflow.envs.tank_emulator --port 0 *args`` (protocol T)."""
+    """``python -m jaxflow.tank --port 0 *args`` (protocol T)."""
     return Served(
-        "jaxflow.envs.tank_emulator",
+        "jaxflow.tank",
         ["--port", "0", *args],
         "tank emulator listening on http://",
         env=env,

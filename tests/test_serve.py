@@ -20,15 +20,17 @@ from hypothesis import strategies as st
 
 from agents import serve
 from agents.serve import AgentServer, ServeConfig, parse_state_string
-from jaxflow import filters, rpc
-from jaxflow.envs import tank_surrogate as ts
+from jaxflow import filters
+from jaxflow.tank import calibration as tcal
+from jaxflow.tank import protocol, rpc
+from jaxflow.tank import protocol as tp
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {"hidden": (16, 16), "batch": 8, "capacity": 5000}
 TINY_ARGS = ["--hidden", "16", "16", "--batch", "8", "--capacity", "5000"]
 FUZZ = settings(max_examples=150, deadline=None)
-FACTS = ts.TankFacts()
-CAL = ts.example_calibration()
+FACTS = tp.TankFacts()
+CAL = tcal.example_calibration()
 
 
 def fault_code(call, *args):
@@ -49,7 +51,7 @@ def faults(call, *args, code, match=None):
 
 def volts_for(cd, cl, n=10, offset=None):
     """Channel-major raw volts of n samples reading (Cd, Cl)."""
-    return ts.coefficients_to_volts(np.tile([cd, cl], (n, 1)), CAL, FACTS, offset)
+    return tcal.coefficients_to_volts(np.tile([cd, cl], (n, 1)), CAL, FACTS, offset)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +85,7 @@ def test_state_strings_as_java_prints_them(text, expected):
      "1,0_2", "0x1p3_1", "1e_2", "1..0_2", "_", "1.0_", "١_2", "1e999_1", "2e4_1"],
 )
 def test_malformed_state_strings_fault(text):
-    msg = faults(parse_state_string, text, code=rpc.BAD_ARGUMENT)
+    msg = faults(parse_state_string, text, code=protocol.BAD_ARGUMENT)
     assert "state" in msg
 
 
@@ -95,7 +97,7 @@ def test_state_parser_fuzz(text):
     try:
         cl, cd = parse_state_string(text)
     except xmlrpc.client.Fault as err:
-        assert err.faultCode == rpc.BAD_ARGUMENT
+        assert err.faultCode == protocol.BAD_ARGUMENT
         return
     parts = text.split("_")
     assert len(parts) == 2
@@ -124,7 +126,7 @@ not_a_state = st.one_of(
 def test_other_payload_types_fault(agent, payload):
     agent.start_episode(-1)
     for call in (agent.request_stochastic_action, agent.request_deterministic_action):
-        assert fault_code(call, payload) == rpc.BAD_ARGUMENT
+        assert fault_code(call, payload) == protocol.BAD_ARGUMENT
 
 
 # -- the voltage path ------------------------------------------------------------------
@@ -143,7 +145,7 @@ def test_voltage_fuzz(agent, payload):
     try:
         action = agent.request_stochastic_action(payload)
     except xmlrpc.client.Fault as err:
-        assert err.faultCode == rpc.BAD_ARGUMENT, err.faultString
+        assert err.faultCode == protocol.BAD_ARGUMENT, err.faultString
         return
     assert len(payload) % 6 == 0 and payload
     assert all(type(v) in (float, int) for v in payload)
@@ -161,7 +163,7 @@ def test_voltage_fuzz(agent, payload):
 )
 def test_bad_voltage_lists_name_the_problem(agent, payload, words):
     agent.start_episode(volts_for(1.0, 0.0))
-    faults(agent.request_deterministic_action, payload, code=rpc.BAD_ARGUMENT,
+    faults(agent.request_deterministic_action, payload, code=protocol.BAD_ARGUMENT,
            match=words)
 
 
@@ -193,19 +195,19 @@ def test_rig_options_set_the_coefficients_scale(tmp_path):
 
 def test_voltage_payload_needs_calibration(tmp_path):
     a = make_agent(tmp_path)
-    faults(a.start_episode, volts_for(1.0, 0.0), code=rpc.BAD_ARGUMENT,
+    faults(a.start_episode, volts_for(1.0, 0.0), code=protocol.BAD_ARGUMENT,
            match="--calibration")
     a.start_episode(-1)
-    faults(a.request_stochastic_action, [0.0] * 6, code=rpc.BAD_ARGUMENT,
+    faults(a.request_stochastic_action, [0.0] * 6, code=protocol.BAD_ARGUMENT,
            match="--calibration")
 
 
 def test_modes_are_not_mixed(agent):
     agent.start_episode(-1)
     faults(agent.request_stochastic_action, volts_for(1.0, 0.0),
-           code=rpc.WRONG_STATE, match="start the episode with the tare")
+           code=protocol.WRONG_STATE, match="start the episode with the tare")
     agent.start_episode(volts_for(1.0, 0.0))
-    faults(agent.request_stochastic_action, "0.1_1.0", code=rpc.WRONG_STATE,
+    faults(agent.request_stochastic_action, "0.1_1.0", code=protocol.WRONG_STATE,
            match="-1")
 
 
@@ -311,7 +313,7 @@ def test_training_error_is_reported_on_the_next_call(tmp_path, monkeypatch):
     a.request_stochastic_action("0.1_1.0")
     a.request_stochastic_action("0.1_1.0")
     assert a.train(10) is True
-    msg = faults(a.start_episode, -1, code=rpc.INTERNAL, match="simulated failure")
+    msg = faults(a.start_episode, -1, code=protocol.INTERNAL, match="simulated failure")
     assert "episode 3" in msg and "transitions were stored" in msg
     assert a.start_episode(-1) is True  # reported once, then the server goes on
     assert a.buffer_size == 11
@@ -319,32 +321,32 @@ def test_training_error_is_reported_on_the_next_call(tmp_path, monkeypatch):
 
 def test_wrong_call_order_and_bad_arguments(tmp_path):
     a = make_agent(tmp_path)
-    faults(a.request_stochastic_action, "0.1_1.0", code=rpc.WRONG_STATE,
+    faults(a.request_stochastic_action, "0.1_1.0", code=protocol.WRONG_STATE,
            match="start_episode")
-    faults(a.train, 10, code=rpc.WRONG_STATE)
-    faults(a.save_eval, 1, 0, code=rpc.WRONG_STATE)
+    faults(a.train, 10, code=protocol.WRONG_STATE)
+    faults(a.save_eval, 1, 0, code=protocol.WRONG_STATE)
     for bad in (True, 1.5, "10", -1, [10], 10**12):
-        faults(a.train, bad, code=rpc.BAD_ARGUMENT)
+        faults(a.train, bad, code=protocol.BAD_ARGUMENT)
     for bad in (-2, True, "1", 1.0):
-        faults(a.init, bad, code=rpc.BAD_ARGUMENT)
+        faults(a.init, bad, code=protocol.BAD_ARGUMENT)
     for bad in (0, "-1", True, [], [0.0] * 5):
-        faults(a.start_episode, bad, code=rpc.BAD_ARGUMENT)
-    faults(a.save_eval, -1, 0, code=rpc.BAD_ARGUMENT)
-    msg = faults(a.init, 7, code=rpc.BAD_ARGUMENT, match="episode 7")
+        faults(a.start_episode, bad, code=protocol.BAD_ARGUMENT)
+    faults(a.save_eval, -1, 0, code=protocol.BAD_ARGUMENT)
+    msg = faults(a.init, 7, code=protocol.BAD_ARGUMENT, match="episode 7")
     assert str(tmp_path / "checkpoints") in msg and "none" in msg
     a.save()
-    msg = faults(a.restore, 3, code=rpc.BAD_ARGUMENT, match="holds episodes 0")
+    msg = faults(a.restore, 3, code=protocol.BAD_ARGUMENT, match="holds episodes 0")
     a.start_episode(-1)
     a.request_stochastic_action("0.1_1.0")
     a.train(0)
-    faults(a.train, 0, code=rpc.WRONG_STATE, match="already")
-    faults(a.request_deterministic_action, "0.1_1.0", code=rpc.WRONG_STATE)
+    faults(a.train, 0, code=protocol.WRONG_STATE, match="already")
+    faults(a.request_deterministic_action, "0.1_1.0", code=protocol.WRONG_STATE)
     assert a.save_eval(1, 2) is True  # the record of the trained episode stands
     ev = np.load(tmp_path / "eval" / "episode_0001_2.npz")
     assert ev["action"].shape == (1, 2)
     methods = a.methods()
-    faults(methods["train"], code=rpc.BAD_ARGUMENT, match="one argument")
-    faults(methods["save_eval"], 1, code=rpc.BAD_ARGUMENT, match="two")
+    faults(methods["train"], code=protocol.BAD_ARGUMENT, match="one argument")
+    faults(methods["save_eval"], 1, code=protocol.BAD_ARGUMENT, match="two")
     assert methods["save"]() is True and methods["save"](1000, "x") is True
 
 
@@ -372,7 +374,7 @@ def test_fresh_init_and_restore_in_process(tmp_path):
     c = AgentServer(ServeConfig(run_dir=str(other), **{**TINY, "hidden": (8,)}),
                     warm_up=False)
     shutil.copytree(tmp_path / "checkpoints", other / "checkpoints")
-    faults(c.restore, 1, code=rpc.BAD_ARGUMENT, match="does not fit")
+    faults(c.restore, 1, code=protocol.BAD_ARGUMENT, match="does not fit")
 
 
 def test_requests_are_fast_after_warm_up(agent):
@@ -533,19 +535,19 @@ def test_served_faults(first):
     c.init(-1)
     with pytest.raises(xmlrpc.client.Fault) as info:
         c.request_stochastic_action("0.1_1.0")
-    assert info.value.faultCode == rpc.WRONG_STATE
+    assert info.value.faultCode == protocol.WRONG_STATE
     c.start_episode(-1)
     for bad in ("0.1", "nan_1", "1_2_3", [0.0] * 7, [0.0, "x"] * 3):
         with pytest.raises(xmlrpc.client.Fault) as info:
             c.request_stochastic_action(bad)
-        assert info.value.faultCode == rpc.BAD_ARGUMENT
+        assert info.value.faultCode == protocol.BAD_ARGUMENT
         assert "Traceback" not in info.value.faultString
     with pytest.raises(xmlrpc.client.Fault) as info:
         c.no_such_method(1)
     assert "not supported" in info.value.faultString
     with pytest.raises(xmlrpc.client.Fault) as info:
         c.train()
-    assert info.value.faultCode == rpc.BAD_ARGUMENT
+    assert info.value.faultCode == protocol.BAD_ARGUMENT
 
 
 BOMB = b"""<?xml version="1.0"?>

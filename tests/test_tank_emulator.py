@@ -3,7 +3,7 @@
 Known answers of the surrogate (Fan et al. 2020: Cd0 1.171, Cd* 0.72, 1.7, the power
 optimum near eps2/eps_max 0.8), its measured lag, shedding frequency and noise, the
 volts conversion, fuzzed input checks, and real emulator servers in subprocesses
-driven through ``jaxflow.rpc`` as the agent's environment will drive them
+driven through ``jaxflow.tank.rpc`` as the agent's environment will drive them
 (``shared/TANK_PROTOCOL.md``).
 """
 
@@ -26,9 +26,14 @@ import servers
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from jaxflow import rpc
-from jaxflow.envs import tank_emulator as te
-from jaxflow.envs import tank_surrogate as ts
+import jaxflow.tank.__main__ as tcli
+from jaxflow.tank import calibration as tcal
+from jaxflow.tank import cfd as tc
+from jaxflow.tank import emulator as te
+from jaxflow.tank import lab as tl
+from jaxflow.tank import protocol, rpc
+from jaxflow.tank import protocol as tp
+from jaxflow.tank import surrogate as ts
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FUZZ = settings(
@@ -36,14 +41,14 @@ FUZZ = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
-INFO_NUMBERS = rpc.TANK_INFO_FIELDS[1:]
+INFO_NUMBERS = protocol.TANK_INFO_FIELDS[1:]
 
 
 # -- helpers: emulator subprocesses --------------------------------------------------
 
 
 def _command(*args: str) -> list[str]:
-    return [sys.executable, "-m", "jaxflow.envs.tank_emulator", *args]
+    return [sys.executable, "-m", "jaxflow.tank", *args]
 
 
 def _env(**extra) -> dict:
@@ -171,7 +176,7 @@ def test_static_map_refuses_outside_the_box(bad):
 
 def quiet(lag_s=1.0, **kw):
     return ts.TankSurrogate(
-        ts.TankFacts(),
+        tp.TankFacts(),
         0,
         noise_std=0.0,
         lag_s=lag_s,
@@ -197,7 +202,7 @@ def test_lag_time_constant_from_a_step_response(lag_s):
 
 
 def test_shedding_frequency_from_a_long_noiseless_trace():
-    tank = ts.TankSurrogate(ts.TankFacts(), 3, noise_std=0.0)
+    tank = ts.TankSurrogate(tp.TankFacts(), 3, noise_std=0.0)
     cl = np.concatenate([tank.advance(0.0, 0.0)["clean"][:, 1] for _ in range(600)])
     cl = cl - cl.mean()
     n = 8 * len(cl)  # zero-padded for a finer frequency grid
@@ -209,7 +214,7 @@ def test_shedding_frequency_from_a_long_noiseless_trace():
 
 
 def test_control_suppresses_shedding():
-    tank = ts.TankSurrogate(ts.TankFacts(), 1, noise_std=0.0)
+    tank = ts.TankSurrogate(tp.TankFacts(), 1, noise_std=0.0)
     rest = np.concatenate([tank.advance(0.0, 0.0)["clean"][:, 1] for _ in range(100)])
     for _ in range(100):  # ten lag times to settle
         tank.advance(-1.0, 1.0)
@@ -219,7 +224,7 @@ def test_control_suppresses_shedding():
 
 def test_noise_std_of_interval_averages():
     for std in (ts.DEFAULT_NOISE_STD, math.sqrt(11.0)):
-        tank = ts.TankSurrogate(ts.TankFacts(), 7, noise_std=std)
+        tank = ts.TankSurrogate(tp.TankFacts(), 7, noise_std=std)
         outs = [tank.advance(0.3, -0.2) for _ in range(1500)]
         err = np.array(
             [(o["cd"] - o["cd_clean"], o["cl"] - o["cl_clean"]) for o in outs]
@@ -232,7 +237,7 @@ def test_noise_std_of_interval_averages():
 
 def test_surrogate_is_deterministic_given_the_seed():
     def run(seed):
-        tank = ts.TankSurrogate(ts.TankFacts(), seed)
+        tank = ts.TankSurrogate(tp.TankFacts(), seed)
         tows = []
         for _ in range(2):
             tank.reset()
@@ -260,11 +265,11 @@ def test_surrogate_is_deterministic_given_the_seed():
 )
 def test_tank_facts_refuse_bad_values(change, field):
     with pytest.raises(ValueError, match=field):
-        ts.TankFacts(**change)
+        tp.TankFacts(**change)
 
 
 def test_tank_facts_counts():
-    f = ts.TankFacts()
+    f = tp.TankFacts()
     assert (f.n_daq, f.n_still, f.n_intervals, f.n_live) == (100, 40, 400, 360)
     assert f.shedding_hz == pytest.approx(0.787, abs=1e-3)
     assert f.L == pytest.approx(9 * f.D) and f.d == pytest.approx(f.D / 8)
@@ -282,26 +287,26 @@ def test_tank_facts_counts():
     cross=st.floats(0.0, 0.1),
 )
 def test_volts_round_trip(samples, offset, cross):
-    facts = ts.TankFacts()
-    cal = ts.example_calibration() @ (np.eye(6) + cross * np.ones((6, 6)) / 6)
+    facts = tp.TankFacts()
+    cal = tcal.example_calibration() @ (np.eye(6) + cross * np.ones((6, 6)) / 6)
     s = np.asarray(samples)
-    volts = ts.coefficients_to_volts(s, cal, facts, offset)
+    volts = tcal.coefficients_to_volts(s, cal, facts, offset)
     assert len(volts) == 6 * len(s) and all(type(v) is float for v in volts)
-    rest = ts.coefficients_to_volts(np.zeros((7, 2)), cal, facts, offset)
+    rest = tcal.coefficients_to_volts(np.zeros((7, 2)), cal, facts, offset)
     want = s.mean(axis=0)[::-1]  # (cl, cd)
-    got = ts.volts_to_coefficients(volts, cal, facts, tare=rest)
+    got = tcal.volts_to_coefficients(volts, cal, facts, tare=rest)
     np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
-    tare = ts.volts_to_coefficients(rest, cal, facts)
-    got2 = ts.volts_to_coefficients(volts, cal, facts, tare=tare)
+    tare = tcal.volts_to_coefficients(rest, cal, facts)
+    got2 = tcal.volts_to_coefficients(volts, cal, facts, tare=tare)
     np.testing.assert_allclose(got2, want, atol=1e-9, rtol=0)
 
 
 def test_volts_conversion_by_hand():
-    facts = ts.TankFacts()
+    facts = tp.TankFacts()
     cal = np.eye(6)
     # One lbf of lift on channel 0, two of drag on channel 1, for two samples each.
     volts = [1.0, 1.0, 2.0, 2.0] + [0.0] * 8
-    cl, cd = ts.volts_to_coefficients(volts, cal, facts)
+    cl, cd = tcal.volts_to_coefficients(volts, cal, facts)
     q = 0.5 * 1000 * 0.2**2 * 0.0508 * 9 * 0.0508
     assert cl == pytest.approx(4.44822 / q) and cd == pytest.approx(2 * 4.44822 / q)
 
@@ -348,10 +353,10 @@ VOLTS = st.one_of(
 @FUZZ
 @given(volts=VOLTS, tare=st.one_of(st.none(), VOLTS))
 def test_volts_to_coefficients_refuses_every_malformed_input(volts, tare):
-    facts, cal = ts.TankFacts(), ts.example_calibration()
+    facts, cal = tp.TankFacts(), tcal.example_calibration()
     valid = _valid_volts(volts) and (tare is None or _valid_volts(tare))
     try:
-        out = ts.volts_to_coefficients(volts, cal, facts, tare=tare)
+        out = tcal.volts_to_coefficients(volts, cal, facts, tare=tare)
     except ValueError as err:
         # Refused: fine if malformed, or if absurd values overflowed.
         assert not valid or "too large" in str(err), err
@@ -372,20 +377,20 @@ def test_volts_to_coefficients_refuses_every_malformed_input(volts, tare):
 )
 def test_volts_to_coefficients_refuses_bad_calibration_or_tare(cal, tare, match):
     with pytest.raises(ValueError, match=match):
-        ts.volts_to_coefficients([0.0] * 6, cal, ts.TankFacts(), tare=tare)
+        tcal.volts_to_coefficients([0.0] * 6, cal, tp.TankFacts(), tare=tare)
 
 
 def test_load_calibration_formats(tmp_path):
-    cal = ts.example_calibration()
+    cal = tcal.example_calibration()
     spaced = tmp_path / "spaced.txt"
     np.savetxt(spaced, cal, header="ATI Gamma, serial 0000 (made up)")
-    np.testing.assert_allclose(ts.load_calibration(spaced), cal, rtol=1e-15)
+    np.testing.assert_allclose(tcal.load_calibration(spaced), cal, rtol=1e-15)
     commas = tmp_path / "commas.csv"
     rows = "\n".join(
         ", ".join(repr(float(x)) for x in row) + "  # row, with a comma" for row in cal
     )
     commas.write_text("# volts -> lbf, lbf-in\n" + rows + "\n")
-    np.testing.assert_array_equal(ts.load_calibration(commas), cal)
+    np.testing.assert_array_equal(tcal.load_calibration(commas), cal)
 
 
 @pytest.mark.parametrize(
@@ -402,13 +407,13 @@ def test_load_calibration_refuses_with_the_file_name(tmp_path, text, match):
     path = tmp_path / "cal.txt"
     path.write_text(text)
     with pytest.raises(ValueError, match=match) as info:
-        ts.load_calibration(path)
+        tcal.load_calibration(path)
     assert "cal.txt" in str(info.value)
 
 
 def test_load_calibration_missing_file(tmp_path):
     with pytest.raises(ValueError, match="nope.txt"):
-        ts.load_calibration(tmp_path / "nope.txt")
+        tcal.load_calibration(tmp_path / "nope.txt")
 
 
 CELL = st.one_of(
@@ -431,7 +436,7 @@ def test_load_calibration_fuzzed(tmp_path, rows, sep, raw):
     else:
         path.write_text("\n".join(sep.join(r) for r in rows))
     try:
-        cal = ts.load_calibration(path)
+        cal = tcal.load_calibration(path)
     except ValueError as err:
         assert "fuzz.cal" in str(err)
         return
@@ -440,9 +445,9 @@ def test_load_calibration_fuzzed(tmp_path, rows, sep, raw):
 
 
 def test_example_calibration_is_well_conditioned():
-    cal = ts.example_calibration()
+    cal = tcal.example_calibration()
     assert cal.shape == (6, 6) and np.linalg.cond(cal) < 20
-    np.testing.assert_array_equal(cal, ts.example_calibration())
+    np.testing.assert_array_equal(cal, tcal.example_calibration())
 
 
 # -- the emulator in-process ---------------------------------------------------------
@@ -452,7 +457,7 @@ def test_example_calibration_is_well_conditioned():
 def live_emulator():
     """Lockstep, live from the first interval, a tow far longer than any test."""
     emu = te.TankEmulator(
-        ts.TankFacts(still_s=0.0, tow_s=1e4, reset_s=0.0),
+        tp.TankFacts(still_s=0.0, tow_s=1e4, reset_s=0.0),
         lockstep=True,
         watchdog_s=600.0,
         noise_std=0.0,
@@ -492,7 +497,7 @@ def test_tank_step_argument_checks_fuzzed(live_emulator, args):
     try:
         out = emu.tank_step(*args)
     except xmlrpc.client.Fault as err:
-        assert err.faultCode == rpc.BAD_ARGUMENT and not valid, err
+        assert err.faultCode == protocol.BAD_ARGUMENT and not valid, err
         assert "tank.step" in err.faultString
         assert emu.motors == before  # the last valid command is kept
         assert emu._k == t_before  # a refused call does not advance time
@@ -506,7 +511,7 @@ def test_tank_step_argument_checks_fuzzed(live_emulator, args):
 
 def test_in_process_server_returns_plain_types():
     emu = te.TankEmulator(
-        ts.TankFacts(tow_s=0.5, still_s=0.2, reset_s=0.0), lockstep=True
+        tp.TankFacts(tow_s=0.5, still_s=0.2, reset_s=0.0), lockstep=True
     )
     serving = te.serve(emu)
     try:
@@ -522,7 +527,7 @@ def test_in_process_server_returns_plain_types():
 
 
 def test_in_process_start_episode_blocks_while_the_carriage_returns():
-    facts = ts.TankFacts(tow_s=0.2, still_s=0.1, reset_s=0.3)
+    facts = tp.TankFacts(tow_s=0.2, still_s=0.1, reset_s=0.3)
     emu = te.TankEmulator(facts, lockstep=True)
     try:
         emu.tank_start_episode()
@@ -544,11 +549,11 @@ class _FailingBackend:
 
 
 def test_a_failing_backend_aborts_the_tow():
-    emu = te.TankEmulator(ts.TankFacts(), _FailingBackend(), lockstep=True)
+    emu = te.TankEmulator(tp.TankFacts(), _FailingBackend(), lockstep=True)
     try:
         emu.tank_start_episode()
         err = fault_of(emu.tank_step, 0.0, 0.0)
-        assert err.faultCode == rpc.ABORTED and "blew up" in err.faultString
+        assert err.faultCode == protocol.ABORTED and "blew up" in err.faultString
         assert emu.state == "aborted"
         assert emu.tank_end_episode()["samples"] == 0
     finally:
@@ -589,7 +594,7 @@ def test_whole_tow(lockstep_server):
     after = proxy.tank.step(0.0, 0.0)
     assert after["done"] and not after["live"]
     err = fault_of(proxy.tank.start_episode)
-    assert err.faultCode == rpc.WRONG_STATE and "finished" in err.faultString
+    assert err.faultCode == protocol.WRONG_STATE and "finished" in err.faultString
     assert proxy.tank.end_episode() == {"episode": episode, "samples": 40000}
     events = [e["event"] for e in read_log(log)]
     assert {"start_episode", "live", "end_episode"} <= set(events)
@@ -601,20 +606,20 @@ def test_wrong_order_calls_name_the_state(lockstep_server):
     fresh_tow(proxy)
     proxy.tank.end_episode()
     err = fault_of(proxy.tank.step, 0.0, 0.0)  # the carriage is returning (0.2 s)
-    assert err.faultCode == rpc.WRONG_STATE and "returning" in err.faultString
+    assert err.faultCode == protocol.WRONG_STATE and "returning" in err.faultString
     t0 = time.monotonic()
     proxy.tank.start_episode()  # waits for the carriage
     assert time.monotonic() - t0 > 0.05
     err = fault_of(proxy.tank.start_episode)
-    assert err.faultCode == rpc.WRONG_STATE and "towing" in err.faultString
+    assert err.faultCode == protocol.WRONG_STATE and "towing" in err.faultString
     proxy.tank.end_episode()
     time.sleep(0.3)
     err = fault_of(proxy.tank.step, 0.0, 0.0)
-    assert err.faultCode == rpc.WRONG_STATE and "idle" in err.faultString
+    assert err.faultCode == protocol.WRONG_STATE and "idle" in err.faultString
     err = fault_of(proxy.tank.end_episode)
-    assert err.faultCode == rpc.WRONG_STATE and "idle" in err.faultString
+    assert err.faultCode == protocol.WRONG_STATE and "idle" in err.faultString
     err = fault_of(proxy.tank.info, 1)
-    assert err.faultCode == rpc.BAD_ARGUMENT
+    assert err.faultCode == protocol.BAD_ARGUMENT
 
 
 def test_bad_actions_are_refused_and_the_tow_goes_on(lockstep_server):
@@ -639,7 +644,7 @@ def test_bad_actions_are_refused_and_the_tow_goes_on(lockstep_server):
     ]
     for args in bad_calls:
         err = fault_of(proxy.tank.step, *args)
-        assert err.faultCode == rpc.BAD_ARGUMENT, (args, err)
+        assert err.faultCode == protocol.BAD_ARGUMENT, (args, err)
         assert "last valid command (0.5, -0.5)" in err.faultString
     nxt = proxy.tank.step(1, -1)  # XML-RPC ints are numbers
     assert nxt["t"] == pytest.approx(first["t"] + 0.1)  # refusals took no time
@@ -654,7 +659,7 @@ def test_stop_from_another_connection(lockstep_server):
         agent.tank.step(0.2, 0.2)
     assert lab.tank.stop() is True
     err = fault_of(agent.tank.step, 0.2, 0.2)
-    assert err.faultCode == rpc.ABORTED and "tank.stop" in err.faultString
+    assert err.faultCode == protocol.ABORTED and "tank.stop" in err.faultString
     assert agent.tank.end_episode()["samples"] == 4500
     stops = [e for e in read_log(log) if e["event"] == "stop"]
     assert stops[-1]["state"] == "towing" and stops[-1]["motors"] == [0.0, 0.0]
@@ -746,7 +751,7 @@ def test_watchdog_zeroes_the_motors_after_three_silent_intervals(paced_server):
     last = time.time()
     time.sleep(0.25)  # > 3 intervals of 20 ms
     err = fault_of(proxy.tank.step, 0.7, -0.7)
-    assert err.faultCode == rpc.ABORTED and "watchdog" in err.faultString
+    assert err.faultCode == protocol.ABORTED and "watchdog" in err.faultString
     limit = 3 * 0.1 / 5
     dog = [
         e for e in read_log(log) if e["event"] == "watchdog" and e["episode"] == episode
@@ -757,14 +762,14 @@ def test_watchdog_zeroes_the_motors_after_three_silent_intervals(paced_server):
     assert dog[0]["wall"] - last <= limit + tolerance
     # Still aborted until the tow ends; then a new one starts.
     err = fault_of(proxy.tank.step, 0.0, 0.0)
-    assert err.faultCode == rpc.ABORTED
+    assert err.faultCode == protocol.ABORTED
     proxy.tank.end_episode()
     assert proxy.tank.start_episode()["episode"] == episode + 1
     proxy.tank.stop()
 
 
 def test_stop_interrupts_a_waiting_step():
-    emu = te.TankEmulator(ts.TankFacts(still_s=0.0, tow_s=100.0), speedup=0.5)
+    emu = te.TankEmulator(tp.TankFacts(still_s=0.0, tow_s=100.0), speedup=0.5)
     try:
         emu.tank_start_episode()
         faults = []
@@ -782,7 +787,7 @@ def test_stop_interrupts_a_waiting_step():
         assert emu.tank_stop() is True
         thread.join(timeout=2)
         assert time.monotonic() - t0 < 0.1
-        assert faults and faults[0].faultCode == rpc.ABORTED
+        assert faults and faults[0].faultCode == protocol.ABORTED
         assert emu.motors == (0.0, 0.0)
     finally:
         emu.close()
@@ -840,8 +845,8 @@ def test_bad_options_exit_2(args, words):
 def test_help_shows_defaults_and_the_cfd_presets_are_the_flows():
     from jaxflow.envs.cylinders import PRESETS
 
-    assert te.CFD_PRESETS == PRESETS
-    text = " ".join(te._parser().format_help().split())
+    assert tc.CFD_PRESETS == PRESETS
+    text = " ".join(tcli._parser().format_help().split())
     for words in ("(default: 40.0)", "{paper,published_code}", "--sensor-noise",
                   "--cells-per-d", "--restore K", "(default: voltage)"):
         assert words in text, words
@@ -885,7 +890,7 @@ class FakeAgent:
         self.bad_reply = bad_reply
         self.bad_at = bad_at
         self.tare = None
-        self.facts, self.cal = ts.TankFacts(), ts.example_calibration()
+        self.facts, self.cal = tp.TankFacts(), tcal.example_calibration()
         self.server = rpc.Server("127.0.0.1", 0)
         for name in (
             "init",
@@ -924,7 +929,7 @@ class FakeAgent:
         self.calls.append((name, type(payload).__name__))
         if isinstance(payload, list):
             self.decoded.append(
-                ts.volts_to_coefficients(payload, self.cal, self.facts, self.tare)
+                tcal.volts_to_coefficients(payload, self.cal, self.facts, self.tare)
             )
         else:
             cl, cd = (float(x) for x in payload.split("_"))
@@ -932,7 +937,7 @@ class FakeAgent:
         n = sum(c[0] == name for c in self.calls)
         if self.bad_reply is not None and n == self.bad_at:
             if self.bad_reply == "fault":
-                raise rpc.fault(rpc.BAD_ARGUMENT, "the agent does not like this")
+                raise rpc.fault(protocol.BAD_ARGUMENT, "the agent does not like this")
             return self.bad_reply
         if isinstance(payload, list):
             return list(self.action)
@@ -964,11 +969,11 @@ def fake_agent(request):
     agent.close()
 
 
-SHORT = ts.TankFacts(tow_s=1.0, still_s=0.5, reset_s=0.0)
+SHORT = tp.TankFacts(tow_s=1.0, still_s=0.5, reset_s=0.0)
 
 
 def test_drive_agent_voltage_mode(fake_agent):
-    results = te.drive_agent(
+    results = tl.drive_agent(
         fake_agent.url, 2, facts=SHORT, updates=7, eval_every=2, lockstep=True, seed=3
     )
     act = "request_stochastic_action"
@@ -996,7 +1001,7 @@ def test_drive_agent_voltage_mode(fake_agent):
 
 
 def test_drive_agent_string_mode_and_resume(fake_agent):
-    results = te.drive_agent(
+    results = tl.drive_agent(
         fake_agent.url,
         1,
         facts=SHORT,
@@ -1029,8 +1034,8 @@ def test_drive_agent_string_mode_and_resume(fake_agent):
     indirect=["fake_agent"],
 )
 def test_drive_agent_stops_on_a_bad_reply(fake_agent, words):
-    with pytest.raises(te.AgentError, match=words) as info:
-        te.drive_agent(fake_agent.url, 2, facts=SHORT, lockstep=True)
+    with pytest.raises(tl.AgentError, match=words) as info:
+        tl.drive_agent(fake_agent.url, 2, facts=SHORT, lockstep=True)
     assert "request_stochastic_action" in str(info.value)
     # Nothing after the bad reply: no zero-rotation fallback, no training.
     assert fake_agent.calls[-1] == ("request_stochastic_action", "list")
@@ -1048,8 +1053,8 @@ def test_drive_agent_stops_on_a_bad_reply(fake_agent, words):
     indirect=True,
 )
 def test_drive_agent_string_mode_refuses_malformed_actions(fake_agent):
-    with pytest.raises(te.AgentError, match="request_stochastic_action"):
-        te.drive_agent(fake_agent.url, 1, facts=SHORT, lockstep=True, mode="string")
+    with pytest.raises(tl.AgentError, match="request_stochastic_action"):
+        tl.drive_agent(fake_agent.url, 1, facts=SHORT, lockstep=True, mode="string")
 
 
 def test_drive_agent_from_the_command_line(fake_agent, tmp_path):
@@ -1130,12 +1135,12 @@ def test_drive_agent_command_line_fails_loudly(fake_agent):
     ],
 )
 def test_java_double_str(x, text):
-    assert te.java_double_str(x) == text
+    assert tl.java_double_str(x) == text
 
 
 @given(st.floats(allow_nan=False, allow_infinity=False))
 def test_java_double_str_round_trips(x):
-    text = te.java_double_str(x)
+    text = tl.java_double_str(x)
     assert float(text) == x
     assert ("E" in text) == (not (1e-3 <= abs(x) < 1e7) and x != 0)
 
@@ -1169,8 +1174,8 @@ def test_cfd_backend_wraps_the_flow_environment(monkeypatch):
     from jaxflow.envs import cylinders
 
     monkeypatch.setattr(cylinders, "make_cylinder_env", _FakeFlowEnv)
-    facts = ts.TankFacts(tow_s=0.3, still_s=0.1)
-    backend = te.CfdBackend(facts, 0, noise_std=0.0, cells_per_d=8)
+    facts = tp.TankFacts(tow_s=0.3, still_s=0.1)
+    backend = tc.CfdBackend(facts, 0, noise_std=0.0, cells_per_d=8)
     assert backend.eps_max == 5.0
     out = backend.advance(0.2, -0.4)
     assert out["samples"].shape == (100, 2)

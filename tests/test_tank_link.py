@@ -17,7 +17,7 @@ import pytest
 import servers
 
 from experiments.flow_control import read_metrics
-from jaxflow.envs import tank_surrogate as ts
+from jaxflow.tank import calibration as tcal
 
 SHORT_TOW = ["--tow-s", "3", "--still-s", "0.5"]  # 25 live steps
 TINY = ["--hidden", "16", "16", "--batch", "16", "--updates", "20"]
@@ -105,14 +105,14 @@ def test_tank_killed_mid_tow_then_resume_finishes(tmp_path):
 
 def test_protocol_a_lab_client_drives_the_agent_server(tmp_path):
     cal = tmp_path / "calibration.txt"
-    np.savetxt(cal, ts.example_calibration())
+    np.savetxt(cal, tcal.example_calibration())
     agent_dir = tmp_path / "agent"
     with servers.agent_server(
         "--run-dir", str(agent_dir), "--case", "I", "--calibration", str(cal),
         "--hidden", "16", "16", "--batch", "16", "--capacity", "2000",
     ) as agent:
         done = subprocess.run(
-            [sys.executable, "-m", "jaxflow.envs.tank_emulator", "--drive-agent",
+            [sys.executable, "-m", "jaxflow.tank", "--drive-agent",
              agent.url, "--episodes", "2", "--mode", "voltage", "--calibration",
              str(cal), "--updates", "20", "--lockstep", *SHORT_TOW],
             cwd=servers.ROOT, env=servers.clean_env(), capture_output=True,

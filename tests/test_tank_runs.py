@@ -23,7 +23,7 @@ from experiments import bench_tank, runs, tank_control, tank_study
 from experiments import tank_drag_reduction as tdr
 from experiments.settings import SettingsError
 from experiments.tank_control import TankLink, TankSettings
-from jaxflow.envs.tank import TankLinkLost
+from jaxflow.tank.env import TankLinkLost
 
 TINY = ["--hidden", "8", "8", "--batch", "8", "--updates", "5"]
 SETTINGS = dict(episodes=2, hidden=(8, 8), batch_size=8, updates=5)

@@ -3,7 +3,7 @@
 Fan et al. (arXiv 2003.03419, Sec. 4) train TD3 on a real tank: a 40 s tow at
 U = 0.2 m/s whose first 4 s hold the cylinders still, 10 Hz control, forces from a
 1000 Hz sensor averaged over each control interval, then a reset pause while the
-carriage returns. Here the tank (a lab's program, or ``jaxflow.envs.tank_emulator``)
+carriage returns. Here the tank (a lab's program, or ``jaxflow.tank``)
 is an XML-RPC server speaking protocol T of ``../shared/TANK_PROTOCOL.md``, and
 :class:`TankEnv` is a gymnax-style environment whose ``reset`` and ``step`` reach it
 through ``jax.experimental.io_callback`` (ordered), so the trainer's jitted acting
@@ -54,7 +54,6 @@ import numpy as np
 from jax.custom_batching import custom_vmap
 from jax.experimental import io_callback
 
-from jaxflow import rpc
 from jaxflow.envs.cylinders import (
     TANK_RE_D_SMALL,
     Box,
@@ -63,6 +62,7 @@ from jaxflow.envs.cylinders import (
     sanitise_action,
     skin_friction_coefficient,
 )
+from jaxflow.tank import protocol, rpc
 
 #: Status codes a callback returns (0: fine).
 OK, ABORTED, LINK_LOST, REFUSED, SHORT_TOW = 0, 1, 2, 3, 4
@@ -134,7 +134,7 @@ class TankClient:
 
     def info(self) -> dict:
         info = self.call("tank.info")
-        missing = [k for k in rpc.TANK_INFO_FIELDS if k not in info]
+        missing = [k for k in protocol.TANK_INFO_FIELDS if k not in info]
         if missing:
             raise ValueError(f"tank.info at {self.url} lacks {missing}")
         if info["protocol"] != "T1":
@@ -214,8 +214,10 @@ class TankEnv:
     def reset(self, key, params: EnvParams | None = None):
         out = io_callback(
             self._reset_host,
-            (jax.ShapeDtypeStruct((2,), jnp.float32),
-             jax.ShapeDtypeStruct((), jnp.int32)),
+            (
+                jax.ShapeDtypeStruct((2,), jnp.float32),
+                jax.ShapeDtypeStruct((), jnp.int32),
+            ),
             ordered=True,
         )
         obs, status = out
@@ -358,8 +360,9 @@ class TankEnv:
             )
         except Exception as err:  # noqa: BLE001 - reported by the host after the call
             return zeros, np.int32(
-                self._fail(TankAborted(f"reset failed: {type(err).__name__}: {err}"),
-                           REFUSED)
+                self._fail(
+                    TankAborted(f"reset failed: {type(err).__name__}: {err}"), REFUSED
+                )
             )
 
     def _step_host(self, a12, k):
@@ -414,7 +417,7 @@ class TankEnv:
         except TankError as err:
             return result(zeros, 0.0, False, True, self._fail(err, LINK_LOST))
         except xmlrpc.client.Fault as err:
-            code = ABORTED if err.faultCode == rpc.ABORTED else REFUSED
+            code = ABORTED if err.faultCode == protocol.ABORTED else REFUSED
             return result(
                 zeros,
                 0.0,
@@ -428,8 +431,9 @@ class TankEnv:
                 0.0,
                 False,
                 True,
-                self._fail(TankAborted(f"step {k + 1}: {type(err).__name__}: {err}"),
-                           REFUSED),
+                self._fail(
+                    TankAborted(f"step {k + 1}: {type(err).__name__}: {err}"), REFUSED
+                ),
             )
 
     def _tank_primitive(self):

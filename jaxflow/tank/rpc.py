@@ -1,7 +1,7 @@
 """Hardened XML-RPC plumbing shared by the tank link's two protocols.
 
 Both directions of ``../shared/TANK_PROTOCOL.md`` speak XML-RPC over HTTP: protocol T
-(the tank, or ``jaxflow.envs.tank_emulator``, serves; ``jaxflow.envs.tank`` calls) and
+(the tank, or ``jaxflow.tank``, serves; ``jaxflow.tank.env`` calls) and
 protocol A (``agents.serve`` serves; the lab's client calls). What both need, written
 once here:
 
@@ -28,26 +28,8 @@ import xmlrpc.client
 from urllib.parse import urlsplit, urlunsplit
 from xmlrpc.server import SimpleXMLRPCRequestHandler, SimpleXMLRPCServer
 
-#: Fault codes (XML-RPC ``faultCode``) of the tank link.
-BAD_ARGUMENT = 1  # a malformed, out-of-range or non-finite argument
-WRONG_STATE = 2  # a call in the wrong state (names the state)
-ABORTED = 3  # the tow was aborted (watchdog, emergency stop)
-INTERNAL = 4  # the server failed; the message says how
-#: Protocol T: the fields of ``tank.info``'s struct (TANK_PROTOCOL.md); all but
-#: ``protocol`` (the string "T1") are doubles.
-TANK_INFO_FIELDS = (
-    "protocol",
-    "control_hz",
-    "daq_hz",
-    "eps_max",
-    "rho",
-    "U",
-    "D",
-    "L",
-    "d",
-    "still_s",
-    "tow_s",
-)
+from jaxflow.tank.protocol import BAD_ARGUMENT, INTERNAL  # noqa: F401
+
 #: Largest request body accepted, bytes (a voltage list of 6 x 1000 doubles is ~0.3 MB).
 MAX_REQUEST_BYTES = 4 * 1024 * 1024
 
