@@ -128,7 +128,7 @@ def make_bptt(env, env_params, config: BPTTConfig, horizon: int) -> BPTT:
         obs, env_state, reward, _, _, info = env.step(key, env_state, action,
                                                       env_params)
         logs = {k: info[k] for k in config.log_keys if k in info}
-        return env_state, obs, reward, action, logs, info.get("blew_up", False)
+        return env_state, obs, reward, action, logs, info.get("failed", False)
 
     def objective(params, env_state, obs, keys):
         env_state, obs = jax.lax.stop_gradient((env_state, obs))
@@ -136,7 +136,7 @@ def make_bptt(env, env_params, config: BPTTConfig, horizon: int) -> BPTT:
         def body(carry, key):
             s, o = carry
             s, o, r, a, logs, blew = one_action(params, s, o, key)
-            return (s, o), {"reward": r, "action": a, "blew_up": blew, **logs}
+            return (s, o), {"reward": r, "action": a, "failed": blew, **logs}
 
         (env_state, obs), logs = jax.lax.scan(body, (env_state, obs), keys)
         return -jnp.mean(logs["reward"]), (env_state, obs, logs)
@@ -209,7 +209,7 @@ def run_episode(
         loss, norm = float(loss), float(norm)
         logs = jax.tree.map(np.asarray, logs)
         wall = time.perf_counter() - t0
-        if not (math.isfinite(loss) and math.isfinite(norm)) or logs["blew_up"].any():
+        if not (math.isfinite(loss) and math.isfinite(norm)) or logs["failed"].any():
             raise FloatingPointError(
                 f"episode {episode}, window {j + 1} ({k} actions): the loss or its "
                 f"gradient is not finite (loss {loss}, gradient norm {norm}) or the "

@@ -21,9 +21,21 @@ seed-vmapped pieces, in the manner of purejaxrl's ``make_train``:
   episodes, chunked like ``act``.
 
 ``train_loop`` is the host loop over episodes that every entry point uses: it gates the
-first update on the buffer size, stops on a solver blow-up without storing the episode,
-evaluates, and writes an atomic checkpoint after every episode, from which a resumed
-run continues bit for bit.
+first update on the buffer size, stops on an environment's failure without storing the
+episode, evaluates, and writes an atomic checkpoint after every episode, from which a
+resumed run continues bit for bit.
+
+The trainer knows no solver and no tank. What it asks of an environment beyond
+gymnax's ``reset``/``step`` (each optional):
+
+* ``info["failed"]`` (bool): this step failed (a simulation blew up, a rig's link was
+  lost); the episode is then neither stored nor checkpointed;
+* ``env.failure_error(*, seed, episode, step, t) -> Exception``: the error to raise
+  for such a failure, in the environment's own words (else :class:`EpisodeFailed`);
+* ``env.offline()``: a context inside which steps answer without touching anything
+  outside the program (a rig), so :func:`precompile` can compile before the first
+  real step;
+* ``info[TrainConfig.time_key]``: the time of a step, for the error message.
 
 Two environment adapters (``TrainConfig.auto_reset``): gymnax environments reset
 themselves when an episode ends and report the true successor in
@@ -57,21 +69,22 @@ from agents.td3 import (
     seed_keys,
     vmap_axes,
 )
-from jaxflow import solver
 
 MODES = ("random", "explore", "online")
 
 
-class SolverBlowUp(solver.SolverBlowUp):
-    """The simulated environment produced non-finite values during an episode.
+class EpisodeFailed(RuntimeError):
+    """An environment reported a failed step (``info["failed"]``) and named no error
+    of its own (``env.failure_error``).
 
     Raised by :func:`train_loop` before the episode is stored or checkpointed, so the
-    last checkpoint stands. ``seed``, ``episode`` (1-based) and ``t`` say where.
+    last checkpoint stands. ``seed``, ``episode`` (1-based), ``step`` and ``t`` say
+    where.
     """
 
-    def __init__(self, message: str, seed: int, episode: int, t: float | None):
+    def __init__(self, message: str, *, seed: int, episode: int, step: int, t=None):
         super().__init__(message)
-        self.seed, self.episode, self.t = seed, episode, t
+        self.seed, self.episode, self.step, self.t = seed, episode, step, t
 
 
 class UpdateBeforeReady(RuntimeError):
@@ -88,10 +101,9 @@ class TrainConfig:
     each episode (the episodic protocol; Fan et al.: 1000), or ``None`` for one update
     per step (online). ``warmup_episodes``: episodes of uniform random actions first.
     ``auto_reset``: the environment resets itself (gymnax); otherwise ``begin`` resets
-    it. ``log_keys``: ``info`` entries recorded at every step. ``failure_key``: a
-    boolean ``info`` entry that marks a blown-up simulation (else ``info["failed"]``,
-    the tank's; ignored if neither is there);
-    ``time_key`` its time, for the error message.
+    it. ``log_keys``: ``info`` entries recorded at every step. ``time_key``: the
+    ``info`` entry of a step's time, named in a failure's message (the module
+    docstring says how an environment reports a failure).
     """
 
     horizon: int
@@ -102,7 +114,6 @@ class TrainConfig:
     eval_episodes: int = 1
     auto_reset: bool = False
     log_keys: tuple[str, ...] = ()
-    failure_key: str = "blew_up"
     time_key: str = "t"
 
     def __post_init__(self):
@@ -281,9 +292,8 @@ def make_trainer(
         log = {"reward": jnp.asarray(reward, jnp.float32)}
         for k in config.log_keys:
             log[k] = info[k]
-        failure = config.failure_key if config.failure_key in info else "failed"
-        if failure in info:
-            log["failed"] = jnp.asarray(info[failure], bool)
+        if "failed" in info:
+            log["failed"] = jnp.asarray(info["failed"], bool)
             if config.time_key in info:
                 log["time"] = info[config.time_key]
         return log
@@ -291,7 +301,7 @@ def make_trainer(
     def padded_scan(body, carry, start):
         """``length`` steps of ``body(carry, i)``; steps at ``i >= horizon`` are
         skipped. ``start`` is unbatched, so the ``cond`` stays a real branch under
-        ``vmap`` (no wasted solver steps in the padding)."""
+        ``vmap`` (no wasted environment steps in the padding)."""
         steps = start + jnp.arange(length, dtype=jnp.int32)
         if config.horizon % length == 0:
             return jax.lax.scan(body, carry, steps)
@@ -312,8 +322,8 @@ def make_trainer(
             obs, env_state = env.reset(k_env, env_params)
         else:
             # ``begin`` resets before every episode, so ``init`` leaves the
-            # environment alone: zeros of the reset's shapes. (A tank's reset starts
-            # a tow; it must not run when the trainer is built.)
+            # environment alone: zeros of the reset's shapes. (A reset may act on
+            # the world, e.g. start a rig's run; it must not run at build time.)
             shapes = jax.eval_shape(env.reset, k_env, env_params)
             obs, env_state = jax.tree.map(
                 lambda s: jnp.zeros(s.shape, s.dtype), shapes
@@ -488,9 +498,9 @@ def _concat_chunks(chunks, horizon):
 def _check_failure(env, logs, episode, start):
     """Raise the episode's failure, if any step of this chunk failed.
 
-    An environment may say what its failure is with a method
-    ``failure_error(seed=, episode=, step=, t=) -> Exception`` (the tank: a lost
-    link or a watchdog abort); otherwise it is a solver blow-up.
+    The environment names its failure with ``failure_error(seed=, episode=, step=,
+    t=) -> Exception`` (a solver blow-up, a lost link); otherwise it is an
+    :class:`EpisodeFailed`.
     """
     if "failed" not in logs:
         return
@@ -503,13 +513,14 @@ def _check_failure(env, logs, episode, start):
     explain = getattr(env, "failure_error", None)
     if explain is not None:
         raise explain(seed=seed, episode=episode, step=start + step + 1, t=t)
-    where = f" at t = {t:.4f} D/U" if t is not None else ""
-    raise SolverBlowUp(
-        f"the flow solution blew up in seed {seed}, episode {episode}, step "
+    where = f" at t = {t:.4g}" if t is not None else ""
+    raise EpisodeFailed(
+        f"the environment reported a failure in seed {seed}, episode {episode}, step "
         f"{start + step + 1}{where}; the episode was not stored and the last "
-        "checkpoint stands (try a smaller time step, a lower eps_max or a finer grid)",
+        "checkpoint stands",
         seed=seed,
         episode=episode,
+        step=start + step + 1,
         t=t,
     )
 
@@ -527,7 +538,8 @@ def run_episode(
     ``episode`` is 0-based. ``on_chunk(j, logs)`` follows each acting chunk;
     ``on_phase("updates")`` comes just before the critic updates start (when they
     run), so a progress display can say that the acting is over. Raises
-    :class:`SolverBlowUp` before storing a blown-up episode. Returns
+    the environment's failure (see the module docstring) before storing a failed
+    episode. Returns
     ``(carry, logs, critic_loss)``.
     """
     cfg = trainer.config
@@ -624,15 +636,16 @@ def precompile(
 ) -> None:
     """Compile the acting and evaluation programs before the first real episode.
 
-    For environments with a ``dry_run()`` context (the tank): inside it their steps
-    answer without the rig, so the programs run once on a copy of ``carry`` and are
-    compiled. Without it, the first ``act`` after the tank's reset would compile
-    for seconds while the tow is live, and the tank's watchdog would abort it.
+    For environments with an ``offline()`` context (one that drives something outside
+    the program, such as a rig): inside it their steps answer without it, so the
+    programs run once on a copy of ``carry`` and are compiled. Without it, the first
+    ``act`` after such an environment's reset would compile for seconds while the
+    outside world waits on it (a rig's watchdog may abort the run).
     """
-    dry_run = getattr(trainer.env, "dry_run", None)
-    if dry_run is None:
+    offline = getattr(trainer.env, "offline", None)
+    if offline is None:
         return
-    with dry_run():
+    with offline():
         c = jax.tree.map(jnp.copy, carry)
         c = trainer.begin(c)
         for mode in _modes(trainer, first, stop):

@@ -274,7 +274,15 @@ def make_rollout(config: FlowConfig, n_steps: int, *, inner: int = 1, **numerics
 
 
 class SolverBlowUp(FloatingPointError):
-    """The flow went non-finite; the message names the step and time."""
+    """The flow went non-finite; the message names the step and time.
+
+    Raised from a learning run (``CylinderEnv.failure_error``), it also carries the
+    ``seed``, ``episode`` (1-based), ``step`` and ``t`` where it happened.
+    """
+
+    def __init__(self, message: str, *, seed=None, episode=None, step=None, t=None):
+        super().__init__(message)
+        self.seed, self.episode, self.step, self.t = seed, episode, step, t
 
 
 def check_finite(forces: Forces, t0: float, dt: float, n0: int = 0):

@@ -2,7 +2,7 @@
 
 ``s' = 0.9 s + 0.1 a``, ``r = -|s'|^2``; episodes are truncated after ``horizon``
 steps and never reset by themselves (like the flow task). ``blow_up_at`` makes the
-step of that index report a blown-up simulation (``info["blew_up"]``, terminated), as
+step of that index report a blown-up simulation (``info["failed"]``, terminated), as
 the flow environment does when its solution goes non-finite.
 """
 
@@ -49,6 +49,6 @@ class ProbeEnv:
         k = state.k + 1
         blew = state.k == params.blow_up_at
         truncated = k >= self.horizon
-        info = {"blew_up": blew, "t": state.t + 0.5, "s0": s[0]}
+        info = {"failed": blew, "t": state.t + 0.5, "s0": s[0]}
         new = ProbeState(s, k, state.t + 0.5)
         return s, new, -jnp.sum(s**2), blew, truncated & ~blew, info

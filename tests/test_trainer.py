@@ -17,7 +17,7 @@ from probe_env import ProbeEnv, ProbeParams
 from agents import checkpoint
 from agents.td3 import TD3Config, TD3Params, seed_keys
 from agents.trainer import (
-    SolverBlowUp,
+    EpisodeFailed,
     TrainConfig,
     UpdateBeforeReady,
     make_trainer,
@@ -25,7 +25,7 @@ from agents.trainer import (
     train_loop,
     update,
 )
-from jaxflow.solver import SolverBlowUp as FlowBlowUp
+from jaxflow.solver import SolverBlowUp
 
 H = 10
 TD3_CFG = TD3Config(
@@ -112,10 +112,13 @@ def test_blow_up_stops_the_run_and_the_last_checkpoint_stands(tmp_path):
     # The same run, continued with an environment whose 7th step blows up.
     broken = make(params=ProbeParams(blow_up_at=6))
     state = restore_state(tmp_path, fresh(broken))
-    with pytest.raises(SolverBlowUp, match="seed 0, episode 3, step 7") as err:
+    with pytest.raises(EpisodeFailed, match="seed 0, episode 3, step 7") as err:
         train_loop(broken, HP, state, n_episodes=4, run_dir=tmp_path, on_episode=record)
-    assert isinstance(err.value, FlowBlowUp)
-    assert (err.value.seed, err.value.episode, err.value.t) == (0, 3, 3.5)
+    # The probe names no error of its own: the trainer's generic one, in no
+    # solver's or tank's words.
+    assert type(err.value) is EpisodeFailed and "flow" not in str(err.value)
+    assert (err.value.seed, err.value.episode, err.value.step) == (0, 3, 7)
+    assert err.value.t == 3.5
     assert (tmp_path / checkpoint.FILENAME).read_bytes() == before
     assert checkpoint.read_metadata(tmp_path)["episode"] == 2
     # Nothing of the blown-up episode reached the stored buffer.
@@ -125,7 +128,7 @@ def test_blow_up_stops_the_run_and_the_last_checkpoint_stands(tmp_path):
 def test_blow_up_is_caught_in_the_chunk_where_it_happens():
     broken = make(chunk=3, params=ProbeParams(blow_up_at=0))
     calls = []
-    with pytest.raises(SolverBlowUp, match="episode 1, step 1"):
+    with pytest.raises(EpisodeFailed, match="episode 1, step 1"):
         train_loop(
             broken, HP, fresh(broken), n_episodes=2, on_chunk=lambda *a: calls.append(a)
         )

@@ -268,9 +268,26 @@ class CylinderEnv:
             "eps": eps,
             "n_clipped": n_clipped,
             "blew_up": blew_up,
+            "failed": blew_up,  # the trainer's word for a failed step
             "t": flow.t,
         }
         return obs, EnvState(flow, k), reward, blew_up, truncated & ~blew_up, info
+
+    def failure_error(self, *, seed, episode, step, t):
+        """The trainer's error for a step that blew up (``info["failed"]``): a
+        :class:`jaxflow.solver.SolverBlowUp` naming where, and what to change."""
+        from jaxflow.solver import SolverBlowUp
+
+        where = f" at t = {t:.4f} D/U" if t is not None else ""
+        return SolverBlowUp(
+            f"the flow solution blew up in seed {seed}, episode {episode}, step "
+            f"{step}{where}; the episode was not stored and the last checkpoint "
+            "stands (try a smaller time step, a lower eps_max or a finer grid)",
+            seed=seed,
+            episode=episode,
+            step=step,
+            t=t,
+        )
 
     # -- pieces --------------------------------------------------------------------
     def rotation_rates(self, action, params: EnvParams):

@@ -57,7 +57,7 @@ class KalmanFilterObservation:
         if hasattr(self.env, "reward_from_obs"):
             filtered = self.env.reward_from_obs(out, info["eps"], params.env)
             # a failed step (solver blow-up, or a tank fault) earns nothing
-            failed = info["blew_up"] if "blew_up" in info else info["failed"]
+            failed = info["failed"]
             reward = jnp.where(failed, 0.0, filtered)
         info = dict(info, raw_obs=obs)
         return out, FilteredState(env_state, kf), reward, terminated, truncated, info

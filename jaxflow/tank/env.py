@@ -30,7 +30,7 @@ code (``agents.trainer``) drives the tank as it drives the simulation.
 * Connection loss: each call is retried with exponential backoff on connection
   errors, then the step fails with :class:`TankLinkLost`; restarting the run with
   ``--resume`` continues from the last checkpoint.
-* ``dry_run()``: inside it the callbacks answer without the tank, so
+* ``offline()``: inside it the callbacks answer without the tank, so
   ``agents.trainer.precompile`` compiles the programs before the first tow (a
   compile after the reset would let the watchdog abort the tow).
 
@@ -280,8 +280,9 @@ class TankEnv:
 
     # -- the trainer's hooks -------------------------------------------------------
     @contextlib.contextmanager
-    def dry_run(self):
-        """Answer every call without the tank (zeros), to compile before a tow."""
+    def offline(self):
+        """Answer every call without the tank (zeros), to compile before a tow
+        (the trainer's ``offline`` hook, ``agents.trainer.precompile``)."""
         self._dry = True
         try:
             yield
