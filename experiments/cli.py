@@ -66,6 +66,19 @@ def domain(text: str) -> tuple[float, float]:
     return length, height
 
 
+def interval(text: str) -> tuple[float, float]:
+    """``-5:-4`` -> ``(-5.0, -4.0)``: a closed range LO:HI with LO < HI."""
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected LO:HI (e.g. -5:-4), got {text!r}"
+        ) from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise argparse.ArgumentTypeError(f"expected finite LO < HI, got {text!r}")
+    return lo, hi
+
+
 def _number_list(text: str, kind: type, what: str) -> tuple:
     try:
         values = tuple(kind(v) for v in text.split(",") if v.strip())

@@ -453,12 +453,27 @@ def gradient_static_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     )
 
 
+#: The finer sweep around the drag optimum's corner of the published_code map: one
+#: cell of the 13 x 13 grid, (-5, -4.17) x (4.17, 5), at 5 x 5 (spacing 0.21).
+CORNER = ("--eps1-range=-5:-4.1667", "--eps2-range=4.1667:5")
+
+
 def gradient_policy_parts(small, folder):
     s = size(small)
     seeds = {"published_code": 2 if small else 3, "paper": 1}
     episodes = ("--episodes", "2") if small else ()
     window = ("--window", "4") if small else ()
-    parts = []
+    # the static bar the feedback policy must beat, measured finer than 13 x 13
+    zoom = (
+        "--preset",
+        "published_code",
+        "--n",
+        "2" if small else "5",
+        *CORNER,
+        *s.flow,
+        *s.sweep_window,
+    )
+    parts = [Part("corner-published_code", "experiments.static_sweep", zoom)]
     for preset, n in seeds.items():
         td3 = folder.parent / f"main-{preset}" / "td3"
         compare = ("--td3", str(td3)) if (td3 / "summary.json").is_file() else ()
@@ -487,7 +502,8 @@ def gradient_policy_parts(small, folder):
 
 def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     rows = []
-    for part in parts:
+    corner = _summary(folder / parts[0].name)["best"]
+    for part in parts[1:]:
         s = _summary(folder / part.name)
         td3 = s.get("td3") or {}
         ref = s.get("reference") or {}
@@ -513,6 +529,11 @@ def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
             "TD3: first episode at 95 %",
         ],
         rows,
+    ) + (
+        f"\nFiner static sweep around the corner ({parts[0].name}, 5 x 5 over "
+        "ε1 ∈ [−5, −4.17], ε2 ∈ [4.17, 5]): best "
+        f"Cd {_cell(corner['cd'])} at ε1 = {corner['eps1']:g}, "
+        f"ε2 = {corner['eps2']:g}.\n"
     )
 
 

@@ -78,13 +78,19 @@ class SweepSettings(SettingsBase):
     projections: int | None = None  # None: the FlowConfig default
     n: int = 13
     eps_max: float = 5.0
+    # A zoomed sweep: n points over each range instead of [-eps_max, eps_max].
+    eps1_range: tuple[float, float] | None = None
+    eps2_range: tuple[float, float] | None = None
     t_start: float = 80.0
     t_settle: float = 5.0
     t_average: float = 10.0
 
     def check(self) -> None:
         cli.check_flow_fields(self)
-        if self.n < 1 or self.n % 2 == 0:
+        zoomed = self.eps1_range is not None or self.eps2_range is not None
+        if zoomed and self.n < 2:
+            raise SettingsError(f"n must be >= 2 on a zoomed sweep, got {self.n}")
+        if not zoomed and (self.n < 1 or self.n % 2 == 0):
             raise SettingsError(
                 f"n must be an odd integer >= 1 (the grid must hold eps = 0 for Cd0), "
                 f"got {self.n}"
@@ -95,7 +101,20 @@ class SweepSettings(SettingsBase):
                 f"eps_max must be in [0, {EPS_LIMIT:g}] (the flows' largest rotation "
                 f"rate), got {self.eps_max:g}"
             )
+        for name in ("eps1_range", "eps2_range"):
+            r = getattr(self, name)
+            if r is not None and not (
+                len(r) == 2 and -self.eps_max <= r[0] < r[1] <= self.eps_max
+            ):
+                raise SettingsError(
+                    f"{name} must be LO < HI within [-eps_max, eps_max] = "
+                    f"[{-self.eps_max:g}, {self.eps_max:g}], got {r}"
+                )
         cli.check_point_window(self)
+
+    def points(self) -> np.ndarray:
+        """The swept (eps1, eps2) pairs (:func:`grid_points`)."""
+        return grid_points(self.n, self.eps_max, self.eps1_range, self.eps2_range)
 
     def flow_config(self):
         """The swept flow (its ``max_rotation`` is ``eps_max``); SettingsError if
@@ -112,9 +131,7 @@ class SweepSettings(SettingsBase):
             changes["projections"] = self.projections
         # the learning commands' step (a whole number per control interval), so
         # that their flow is this sweep's and they find it as their reference
-        return cli.build_flow(
-            FLOWS[self.preset], changes, interval=cli.ACTION_INTERVAL
-        )
+        return cli.build_flow(FLOWS[self.preset], changes, interval=cli.ACTION_INTERVAL)
 
     def window_steps(self, dt: float) -> tuple[int, int]:
         """``(n_settle, n_average)`` solver steps; the start and the average refused
@@ -122,11 +139,14 @@ class SweepSettings(SettingsBase):
         return cli.point_window_steps(self, dt)
 
 
-def grid_points(n: int, eps_max: float) -> np.ndarray:
+def grid_points(n: int, eps_max: float, eps1_range=None, eps2_range=None) -> np.ndarray:
     """All (eps1, eps2) pairs, eps1 varying slowest: ``(n * n, 2)`` (n = 1: eps = 0,
-    not linspace's lone -eps_max)."""
+    not linspace's lone -eps_max). A range ``(lo, hi)`` replaces ``[-eps_max,
+    eps_max]`` on its axis (a zoomed sweep, e.g. around the drag optimum's corner)."""
     e = np.linspace(-eps_max, eps_max, n) if n > 1 else np.zeros(1)
-    e1, e2 = np.meshgrid(e, e, indexing="ij")
+    a1 = e if eps1_range is None else np.linspace(*eps1_range, n)
+    a2 = e if eps2_range is None else np.linspace(*eps2_range, n)
+    e1, e2 = np.meshgrid(a1, a2, indexing="ij")
     return np.stack([e1.ravel(), e2.ravel()], axis=1)
 
 
@@ -293,16 +313,17 @@ def summarise(
     cd = np.array([r["cd_mean"] for r in rows])
     tol = 1e-9 * max(eps_max, 1.0)
     at_rest = (np.abs(e1) < tol) & (np.abs(e2) < tol)
+    # a zoomed sweep may not hold eps = 0: no Cd0, so no eta either
     cd0 = float(cd[at_rest][0]) if at_rest.any() else float("nan")
     best = int(np.argmin(cd))
-    diag = (np.abs(e1 + e2) < tol) & (e2 >= -tol)
+    diag = (np.abs(e1 + e2) < tol) & (e2 >= -tol) & at_rest.any()
     order = np.argsort(e2[diag])
     eps = e2[diag][order]
     cd_diag = cd[diag][order]
     eta = (cd0 - cd_diag) - c_f * np.pi * d_ratio * 2 * np.abs(eps) ** 3
     k = int(np.argmax(eta)) if eta.size else None
     return {
-        "cd0": cd0,
+        "cd0": cd0 if math.isfinite(cd0) else None,
         "best": {
             "eps1": float(e1[best]),
             "eps2": float(e2[best]),
@@ -329,23 +350,29 @@ def plot(rows: list[dict], summary: dict, path: pathlib.Path, title: str):
 
     table = {(r["eps1"], r["eps2"]): r for r in rows}
     keys = sorted(table)
-    e = np.unique([k[0] for k in keys])
-    cd = np.full((e.size, e.size), np.nan)
+    # each axis its own values: a zoomed sweep's two ranges differ
+    e1 = np.unique([k[0] for k in keys])
+    e2 = np.unique([k[1] for k in keys])
+    cd = np.full((e1.size, e2.size), np.nan)
     cl = np.full_like(cd, np.nan)
     for (a, b), r in table.items():
-        i, j = np.searchsorted(e, a), np.searchsorted(e, b)
+        i, j = np.searchsorted(e1, a), np.searchsorted(e2, b)
         cd[i, j], cl[i, j] = r["cd_mean"], r["cl_mean"]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.4))
     for ax, field, label in ((axes[0], cd, "mean Cd"), (axes[1], cl, "mean Cl")):
-        im = ax.contourf(e, e, field.T, levels=20, cmap="viridis")
+        im = ax.contourf(e1, e2, field.T, levels=20, cmap="viridis")
         fig.colorbar(im, ax=ax, label=label)
-        ax.plot(0, 0, marker="*", color="w", markersize=14, markeredgecolor="k")
+        if summary["cd0"] is not None:
+            ax.plot(0, 0, marker="*", color="w", markersize=14, markeredgecolor="k")
         ax.set_xlabel("eps1 (upper cylinder)")
         ax.set_ylabel("eps2 (lower cylinder)")
         ax.set_aspect("equal")
     if np.nanmin(cl) < 0 < np.nanmax(cl):
-        axes[1].contour(e, e, cl.T, levels=[0.0], colors="w", linestyles="--")
-    axes[0].set_title(f"{title}: mean Cd (Cd0 = {summary['cd0']:.3f})")
+        axes[1].contour(e1, e2, cl.T, levels=[0.0], colors="w", linestyles="--")
+    cd0 = summary["cd0"]
+    axes[0].set_title(
+        f"{title}: mean Cd" + ("" if cd0 is None else f" (Cd0 = {cd0:.3f})")
+    )
     axes[1].set_title("mean Cl, Cl = 0 dashed")
     curve = summary["eta_curve"]
     axes[2].plot(curve["eps2"], curve["eta"], "o-")
@@ -381,6 +408,16 @@ def build_parser():
         default=5.0,
         help=f"the grid spans [-eps_max, eps_max]^2 (<= {EPS_LIMIT:g})",
     )
+    for axis in (1, 2):
+        g.add_argument(
+            f"--eps{axis}-range",
+            type=cli.interval,
+            default=None,
+            metavar="LO:HI",
+            help=f"a zoomed sweep: --n points over LO..HI on eps{axis} (default: "
+            "-eps_max..eps_max); Cd0 and the eta curve then come only from points "
+            "the grid holds",
+        )
     cli.add_point_window_arguments(g)
     g.add_argument(
         "--batch",
@@ -415,6 +452,8 @@ def build_settings(args) -> SweepSettings:
         projections=args.projections,
         n=args.n,
         eps_max=args.eps_max,
+        eps1_range=args.eps1_range,
+        eps2_range=args.eps2_range,
         t_start=args.t_start,
         t_settle=args.t_settle,
         t_average=args.t_average,
@@ -464,7 +503,7 @@ def run_sweep(prep: cli.Prepared) -> dict:
     args, s = prep.args, prep.settings
     config = s.flow_config()
     n_settle, n_average = s.window_steps(config.dt)
-    points = grid_points(s.n, s.eps_max)
+    points = s.points()
     batch = min(args.batch, len(points))
     runs.check_memory(
         batch * flow_bytes(config),
@@ -486,6 +525,8 @@ def run_sweep(prep: cli.Prepared) -> dict:
         "flow": flow,
         "n": s.n,
         "eps_max": s.eps_max,
+        "eps1_range": s.eps1_range,
+        "eps2_range": s.eps2_range,
         "t_start": s.t_start,
         "t_settle": s.t_settle,
         "t_average": s.t_average,
@@ -558,8 +599,10 @@ def run_sweep(prep: cli.Prepared) -> dict:
     b = summary["best"]
     if b["cd_all"] is not None:
         print(f"at the best point the bodies' summed Cd is {b['cd_all']:.4f}")
+    cd0 = summary["cd0"]
+    cd0_text = "not in the grid" if cd0 is None else f"{cd0:.4f}"
     print(
-        f"Cd0 = {summary['cd0']:.4f}; best static point Cd* = {b['cd']:.4f} at "
+        f"Cd0 = {cd0_text}; best static point Cd* = {b['cd']:.4f} at "
         f"eps1 = {b['eps1']:g}, eps2 = {b['eps2']:g} (Cl {b['cl']:.3f}); "
         f"{summary['negative_drag_points']} points with negative drag"
     )

@@ -116,6 +116,27 @@ def test_summary_from_a_known_table():
     assert s["eta_curve"]["eta"][1] == pytest.approx(1.0 - friction)
 
 
+
+def test_a_zoomed_grid_spans_its_ranges_and_has_no_cd0():
+    pts = static_sweep.grid_points(3, 5.0, (-5.0, -4.0), (4.0, 5.0))
+    assert pts.shape == (9, 2)
+    assert sorted(set(pts[:, 0])) == [-5.0, -4.5, -4.0]
+    assert sorted(set(pts[:, 1])) == [4.0, 4.5, 5.0]
+    rows = [
+        {"eps1": a, "eps2": b, "cd_mean": 1.0 + a - b, "cl_mean": 0.0}
+        for a, b in pts
+    ]
+    s = static_sweep.summarise(rows, 5.0)
+    # no eps = 0 in the grid: no Cd0 and no eta, but the best point is found
+    assert s["cd0"] is None and s["eta_max"] is None
+    assert (s["best"]["eps1"], s["best"]["eps2"]) == (-5.0, 5.0)
+    with pytest.raises(static_sweep.SettingsError, match="eps1_range"):
+        static_sweep.SweepSettings(n=3, eps1_range=(-6.0, -4.0))
+    with pytest.raises(static_sweep.SettingsError, match=">= 2 on a zoomed"):
+        static_sweep.SweepSettings(n=1, eps2_range=(4.0, 5.0))
+    # an even n is fine when zoomed (the odd rule keeps eps = 0 on a full grid)
+    assert len(static_sweep.SweepSettings(n=2, eps2_range=(4.0, 5.0)).points()) == 4
+
 def test_a_used_folder_is_refused_and_another_configuration_is_not_resumed(
     tmp_path, cache, capsys
 ):
