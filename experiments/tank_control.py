@@ -22,7 +22,8 @@ change). Resuming a finished run redraws its summary and figures without a tank.
 
 :class:`TankSettings` is what a run computes (stored, compared on resume);
 :class:`TankLink` is how to reach the tank (its URL, timeout, retries: free to change
-on resume). The token is never stored.
+on resume). The token is never stored: it travels in an HTTP header only
+(``jaxflow.tank.rpc.connect``), and error texts are scrubbed of it.
 """
 
 from __future__ import annotations

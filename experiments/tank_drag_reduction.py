@@ -13,36 +13,39 @@ the reward and the Kalman filter (I: -sgn(Cd) Cd^2 - 0.1 Cl^2, filtered; II: the
 unfiltered; III: -sgn(Cd) Cd^2, filtered); ``--task power`` learns eta with one action
 eps2 = -eps1 and N(0, 0.01^2) exploration, Cd0 measured by a tow at zero rotation
 unless ``--cd0`` gives it. The tank speaks protocol T (../shared/TANK_PROTOCOL.md);
-a non-loopback tank needs its token (``--token`` or JAXFLOW_TOKEN; never stored).
+a tank with a token needs it: ``--token-file PATH`` (its first line) or
+JAXFLOW_TOKEN (``--token TOKEN`` works too, but every user of the machine sees it in
+``ps``); the token is never stored, nor printed.
 
 The run folder (``--run-dir``, absent or empty; default runs/tank-case-I-<time> or
 runs/tank-power-<time>) gets its manifest, config.json, before the first tow. Seeds
 run one after another (one tank), each in RUN_DIR/seed-K; RUN_DIR holds their
 metrics together, summary.json and the figures. ``--resume DIR`` is the one way to
 continue a run (after a lost link, a kill): from its last checkpoints, against the
-same rig; ``--tank``, ``--token``, ``--timeout`` and ``--retries`` may be given anew
-beside it, any other option must equal the stored one. Resuming a finished run
-redraws its summary and figures and trains nothing (no tank needed). Exit status: 2
-for a refused input, 1 when the tank fails or the link is lost (the run can then be
-resumed).
+same rig; ``--tank``, ``--token``, ``--token-file``, ``--timeout`` and ``--retries``
+may be given anew beside it, any other option must equal the stored one. Resuming a
+finished run redraws its summary and figures and trains nothing (no tank needed).
+Exit status: 2 for a refused input, 1 when the tank fails or the link is lost (the
+run can then be resumed).
 """
 
 from __future__ import annotations
 
-import os
 import sys
 
 from experiments import cli, runs
 from experiments.settings import SettingsError
 from jaxflow.envs.cylinders import CASES
+from jaxflow.tank import rpc
 
 COMMAND = "experiments.tank_drag_reduction"
 #: Options that may be given anew beside --resume: how to reach the tank.
-LINK_OPTIONS = ("tank", "token", "timeout", "retries")
+LINK_OPTIONS = ("tank", "token", "token_file", "timeout", "retries")
 
 
 def add_tank_arguments(p, *, token: bool = True) -> None:
-    """``--tank``, ``--token``, ``--timeout``, ``--retries``: the link."""
+    """``--tank``, ``--token``, ``--token-file``, ``--timeout``, ``--retries``: the
+    link."""
     g = p.add_argument_group("the tank (may change on --resume)")
     g.add_argument(
         "--tank",
@@ -52,9 +55,7 @@ def add_tank_arguments(p, *, token: bool = True) -> None:
         "run; on --resume, default the stored one)",
     )
     if token:
-        g.add_argument(
-            "--token", default=None, help="shared token (default $JAXFLOW_TOKEN)"
-        )
+        rpc.add_token_arguments(g, stored=True)
     g.add_argument(
         "--timeout", type=float, default=10.0, help="seconds per tank call"
     )
@@ -160,12 +161,24 @@ def link_from(prep, parser):
         given = stored
     if given.get("url") is None:
         raise SettingsError("--tank URL is required (the protocol T server)")
+    if "@" in str(given["url"]):  # a token in the URL would be stored: refused
+        try:
+            rpc.plain_url(given["url"])
+        except ValueError as err:
+            raise SettingsError(f"--tank: {err}") from None
     return TankLink(**given)
 
 
 def scrub_token(prep) -> str | None:
-    """The token (typed or $JAXFLOW_TOKEN), removed from what the manifest stores."""
-    token = getattr(prep.args, "token", None) or os.environ.get("JAXFLOW_TOKEN")
+    """The token (``--token``, ``--token-file`` or $JAXFLOW_TOKEN:
+    :func:`jaxflow.tank.rpc.token_from`), its value removed from what the manifest
+    stores (the options and the command line; the path of ``--token-file`` stays)."""
+    try:
+        token = rpc.token_from(
+            getattr(prep.args, "token", None), getattr(prep.args, "token_file", None)
+        )
+    except ValueError as err:
+        raise SettingsError(str(err)) from None
     if getattr(prep.args, "token", None) is not None:
         prep.args.token = None
     argv, skip = [], False

@@ -18,8 +18,10 @@ study.json): per task the late-window Cd (or eta) of the first and last episodes
 mean +- std over seeds, and per seed the first episode reaching 95 % of the best
 static drag reduction. ``--resume DIR`` continues the study: finished tasks are
 kept, an interrupted one is resumed from its checkpoints; ``--tank``, ``--token``,
-``--timeout`` and ``--retries`` may be given anew beside it. Exit status: 2 for a
-refused input, 1 when the tank fails or the link is lost.
+``--token-file``, ``--timeout`` and ``--retries`` may be given anew beside it. A tank
+with a token needs it: ``--token-file PATH`` or JAXFLOW_TOKEN (``--token TOKEN``
+works too, but every user of the machine sees it in ``ps``); it is never stored.
+Exit status: 2 for a refused input, 1 when the tank fails or the link is lost.
 """
 
 from __future__ import annotations

@@ -1,5 +1,7 @@
-"""The protocol A agent server (agents.serve): payloads, transitions, the background
-training, checkpoints, and a real server in a subprocess driven as the lab would."""
+"""The protocol A surface (agents.serve): payloads decoded and refused as faults,
+the method table, the run folder, the command line, and real servers in subprocesses
+driven as labs would (one client per episode among them). The agent it drives is
+tested in test_tank_agent.py."""
 
 import http.client
 import json
@@ -20,7 +22,6 @@ from hypothesis import strategies as st
 
 from agents import serve
 from agents.serve import AgentServer, ServeConfig, parse_state_string
-from jaxflow import filters
 from jaxflow.tank import calibration as tcal
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank import protocol as tp
@@ -175,7 +176,8 @@ def test_tare_is_subtracted(agent):
     action = agent.request_stochastic_action(live)
     assert len(action) == 2
     # Recorded unfiltered (Cd, Cl): the live reading minus the tare.
-    np.testing.assert_allclose(agent._unfiltered[-1], [-0.4, 0.25], atol=1e-5)
+    np.testing.assert_allclose(agent.agent.record.unfiltered[-1], [-0.4, 0.25],
+                               atol=1e-5)
 
 
 def test_rig_options_set_the_coefficients_scale(tmp_path):
@@ -188,7 +190,8 @@ def test_rig_options_set_the_coefficients_scale(tmp_path):
                     calibration=CAL, facts=facts)
     a.start_episode(volts_for(0.0, 0.0))
     a.request_stochastic_action(volts_for(1.0, 0.5))
-    np.testing.assert_allclose(a._unfiltered[-1], [0.9, 0.45], rtol=1e-5)
+    np.testing.assert_allclose(a.agent.record.unfiltered[-1], [0.9, 0.45],
+                               rtol=1e-5)
     with pytest.raises(ValueError):
         serve.facts_from_args(serve.build_parser().parse_args(["--span", "-1"]))
 
@@ -209,114 +212,6 @@ def test_modes_are_not_mixed(agent):
     agent.start_episode(volts_for(1.0, 0.0))
     faults(agent.request_stochastic_action, "0.1_1.0", code=protocol.WRONG_STATE,
            match="-1")
-
-
-# -- transitions, rewards, training ----------------------------------------------------
-
-
-def test_known_record_gives_known_rewards(tmp_path):
-    a = make_agent(tmp_path, filter="none")
-    a.start_episode(-1)
-    actions = [a.request_stochastic_action("0.2_0.5") for _ in range(3)]
-    assert a.train(0) is True
-    a.wait()
-    rec = np.load(tmp_path / "episodes" / "episode_0001.npz")
-    # Case I/II reward of the next state: -sgn(Cd) Cd^2 - 0.1 Cl^2.
-    np.testing.assert_allclose(rec["reward"], [-0.25 - 0.004] * 2, rtol=1e-6)
-    np.testing.assert_allclose(rec["state"], [[0.5, 0.2]] * 3)  # (Cd, Cl)
-    sent = np.array([[float(x) for x in s.split("_")] for s in actions])
-    np.testing.assert_array_equal(rec["action"], sent.astype(np.float32))
-    buf = a._buffer
-    assert int(buf.size) == 2 and a.episode == 1
-    np.testing.assert_allclose(buf.data.obs[:2], [[0.5, 0.2]] * 2)
-    np.testing.assert_allclose(buf.data.action[:2], sent[:2], rtol=1e-6)
-    np.testing.assert_allclose(buf.data.reward[:2], [-0.254] * 2, rtol=1e-6)
-    assert not bool(buf.data.terminated[:2].any())
-    lines = (tmp_path / "metrics.csv").read_text().splitlines()
-    assert lines[0].startswith("episode,steps,updates,transitions")
-    assert lines[1].startswith("1,0,0,2,2,")
-
-
-def test_drag_and_power_rewards(tmp_path):
-    a = make_agent(tmp_path / "drag", filter="none", reward="drag")
-    a.start_episode(-1)
-    for cd in ("-0.5", "0.5"):
-        a.request_stochastic_action(f"0.2_{cd}")
-    a.train(0)
-    a.wait()
-    r = np.load(tmp_path / "drag" / "episodes" / "episode_0001.npz")["reward"]
-    np.testing.assert_allclose(r, [-0.25], rtol=1e-6)
-
-    p = make_agent(tmp_path / "power", filter="none", reward="power", cd0=1.171)
-    assert p.config.one_action and p.config.explore_std == 0.01
-    p.start_episode(-1)
-    sent = [p.request_stochastic_action("0.1_0.9") for _ in range(2)]
-    a1, a2 = (float(x) for x in sent[0].split("_"))
-    assert a2 == -a1  # one action a, sent as [-a, a] (eps2 = a eps_max)
-    p.train(0)
-    p.wait()
-    r = np.load(tmp_path / "power" / "episodes" / "episode_0001.npz")["reward"]
-    eps = abs(a1) * 3.66
-    eta = (1.171 - 0.9) - serve.skin_friction_coefficient(
-        serve.TANK_RE_D_SMALL) * math.pi * 0.125 * 2 * eps**3
-    np.testing.assert_allclose(r, [eta], rtol=1e-5)
-    assert p._buffer.data.action.shape[1] == 1
-
-
-def test_kalman_filter_is_applied(tmp_path):
-    a = make_agent(tmp_path)  # kalman by default
-    a.start_episode(-1)
-    a.request_deterministic_action("0.4_1.2")
-    gain = 1.25 / (1.25 + 11.0)  # P- = P0 + Q, K = P- / (P- + R)
-    np.testing.assert_allclose(a._filtered[-1], [gain * 1.2, gain * 0.4], rtol=1e-6)
-    # A fresh episode resets the filter.
-    a.start_episode(-1)
-    a.request_deterministic_action("0.4_1.2")
-    np.testing.assert_allclose(a._filtered[-1], [gain * 1.2, gain * 0.4], rtol=1e-6)
-    assert filters.KalmanParams().q == 0.25
-
-
-def test_training_gate_and_updates(tmp_path):
-    a = make_agent(tmp_path, filter="none")
-    a.start_episode(-1)
-    for i in range(5):  # 4 transitions < one batch of 8
-        a.request_stochastic_action(f"0.{i}_1.0")
-    a.train(20)
-    a.wait()
-    before = a._agent
-    assert int(before.step) == 0
-    a.start_episode(-1)
-    for i in range(10):
-        a.request_stochastic_action(f"0.{i}_1.0")
-    a.train(20)
-    a.save()  # waits for the updates
-    assert int(a._agent.step) == 20 and a.buffer_size == 13
-    rows = (tmp_path / "metrics.csv").read_text().splitlines()[1:]
-    assert [r.split(",")[2] for r in rows] == ["0", "20"]
-    assert math.isfinite(float(rows[1].split(",")[8]))  # critic loss
-    assert (tmp_path / "checkpoints" / "episode_0002" / "checkpoint.msgpack").is_file()
-
-
-def test_training_error_is_reported_on_the_next_call(tmp_path, monkeypatch):
-    a = make_agent(tmp_path, filter="none")
-    for _ in range(2):  # fill the buffer past one batch
-        a.start_episode(-1)
-        for i in range(6):
-            a.request_stochastic_action(f"0.{i}_1.0")
-        a.train(0)
-
-    def broken(*args):
-        raise RuntimeError("simulated failure")
-
-    monkeypatch.setattr(a, "_update", broken)
-    a.start_episode(-1)
-    a.request_stochastic_action("0.1_1.0")
-    a.request_stochastic_action("0.1_1.0")
-    assert a.train(10) is True
-    msg = faults(a.start_episode, -1, code=protocol.INTERNAL, match="simulated failure")
-    assert "episode 3" in msg and "transitions were stored" in msg
-    assert a.start_episode(-1) is True  # reported once, then the server goes on
-    assert a.buffer_size == 11
 
 
 def test_wrong_call_order_and_bad_arguments(tmp_path):
@@ -340,7 +235,8 @@ def test_wrong_call_order_and_bad_arguments(tmp_path):
     a.request_stochastic_action("0.1_1.0")
     a.train(0)
     faults(a.train, 0, code=protocol.WRONG_STATE, match="already")
-    faults(a.request_deterministic_action, "0.1_1.0", code=protocol.WRONG_STATE)
+    faults(a.request_stochastic_action, "0.1_1.0", code=protocol.WRONG_STATE,
+           match="episode 1 was handed to train")
     assert a.save_eval(1, 2) is True  # the record of the trained episode stands
     ev = np.load(tmp_path / "eval" / "episode_0001_2.npz")
     assert ev["action"].shape == (1, 2)
@@ -365,7 +261,7 @@ def test_fresh_init_and_restore_in_process(tmp_path):
     b = AgentServer(ServeConfig(run_dir=str(tmp_path), filter="none", **TINY),
                     resume=True)
     assert b.init(1) is True
-    assert b.episode == 1 and b.buffer_size == 8 and int(b._agent.step) == 20
+    assert b.episode == 1 and b.buffer_size == 8 and int(b.agent.params.step) == 20
     b.start_episode(-1)
     assert b.request_deterministic_action("0.3_0.9") == want
     assert b.init(-1) is False and b.episode == 0 and b.buffer_size == 0
@@ -385,6 +281,34 @@ def test_requests_are_fast_after_warm_up(agent):
         agent.request_stochastic_action(f"0.{i % 10}_1.1")
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 5e-3  # ~0.1 ms measured; a retrace would be ~50 ms
+
+
+def test_deterministic_request_outside_an_episode(tmp_path):
+    """As the published server: request_deterministic_action at any time, answered
+    in the payload's form, nothing recorded; a stochastic one outside an episode
+    stays a fault (issue 18)."""
+    a = AgentServer(ServeConfig(run_dir=str(tmp_path), **TINY), calibration=CAL,
+                    facts=FACTS)
+    text = a.request_deterministic_action("0.3_0.9")
+    assert isinstance(text, str) and len(text.split("_")) == 2
+    volts = a.request_deterministic_action(volts_for(0.9, 0.3))
+    assert isinstance(volts, list) and all(type(x) is float for x in volts)
+    assert a.status()["phase"] == "idle" and a.agent.record is None
+    faults(a.request_stochastic_action, "0.3_0.9", code=protocol.WRONG_STATE,
+           match="state 'idle'")
+    # The same answer as an episode's first step (a fresh filter there too).
+    a.start_episode(-1)
+    assert a.request_deterministic_action("0.3_0.9") == text
+    assert a.status()["steps"] == 1
+    # Malformed payloads are still refused outside an episode.
+    a.init(-1)
+    faults(a.request_deterministic_action, "nan_1", code=protocol.BAD_ARGUMENT)
+
+
+def test_in_process_calls_are_the_local_client(tmp_path):
+    a = make_agent(tmp_path)
+    a.start_episode(-1)
+    assert a.status()["owner"] == rpc.caller() == "local"
 
 
 # -- the run folder -------------------------------------------------------------------
@@ -433,6 +357,63 @@ def test_resume_takes_free_options_and_refuses_a_live_server(tmp_path):
         sleeper.wait()
 
 
+def _dead_pid() -> int:
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def test_resume_removes_the_temp_files_of_a_crashed_save(tmp_path):
+    """Issue 18: a crash during save left ``.checkpoint.msgpack.tmp-PID`` for ever;
+    serving the folder again removes it, and the checkpoint beside it restores."""
+    d = tmp_path / "run"
+    a = AgentServer(ServeConfig(run_dir=str(d), **TINY), warm_up=False)
+    a.save()
+    a.close()
+    folder = d / "checkpoints" / "episode_0000"
+    stale = [folder / f".checkpoint.msgpack.tmp-{_dead_pid()}",
+             d / f".config.json.tmp-{_dead_pid()}"]
+    for path in stale:
+        path.write_bytes(b"half a file")
+    b = AgentServer(ServeConfig(run_dir=str(d), **TINY), warm_up=False, resume=True)
+    assert not any(path.exists() for path in stale)
+    assert b.init(0) is True
+    b.close()
+
+
+def test_scrubbed_argv_holds_no_token():
+    argv = ["--token", "s3cret", "--port", "0", "--token=s3cret", "--token-file",
+            "/run/tok.txt", "--run-dir", "runs/s3cret"]
+    out = serve._scrubbed(argv, "s3cret")
+    assert out == ["--port", "0", "--token-file", "/run/tok.txt", "--run-dir",
+                   "runs/***"]
+    assert serve._scrubbed(["--port", "0"]) == ["--port", "0"]
+
+
+def test_main_never_stores_the_token(tmp_path, monkeypatch, capsys):
+    """``python -m agents.serve --token T`` in process (serve_forever stops at
+    once): the token is in no file of the run folder and not in the output."""
+    token = "tok-8f3a-secret"
+    d = tmp_path / "run"
+    monkeypatch.setattr(rpc.Server, "serve_forever",
+                        lambda self: (_ for _ in ()).throw(KeyboardInterrupt))
+    monkeypatch.setattr(serve.signal, "signal", lambda *args: None)
+    handlers = list(serve.log.handlers)
+    try:
+        serve.main(["--port", "0", "--run-dir", str(d), "--token", token,
+                    *TINY_ARGS])
+    finally:
+        serve.log.handlers[:] = handlers
+    out = capsys.readouterr()
+    manifest = json.loads((d / "config.json").read_text())
+    assert manifest["state"]["status"] == "finished"
+    assert "--token" not in manifest["argv"] and "token" not in manifest["options"]
+    for path in d.rglob("*"):
+        if path.is_file():
+            assert token.encode() not in path.read_bytes(), path
+    assert token not in out.out + out.err
+
+
 # -- a real server in a subprocess -----------------------------------------------------
 
 
@@ -445,8 +426,12 @@ class Served(servers.Served):
             env=env, log_path=log_path,
         )
 
-    def client(self, token=None):
-        return rpc.connect(self.url, token=token, timeout=60)
+    def client(self, token=None, *, own_id=False):
+        """A proxy; all of a shared server's tests are one lab (one client id), so
+        that one test's unfinished episode is not another client's to the next,
+        unless ``own_id`` (a second lab)."""
+        lab = None if own_id else "the-tests-lab"
+        return rpc.connect(self.url, token=token, timeout=60, client_id=lab)
 
 
 def env_without_token():
@@ -469,14 +454,16 @@ def run_dir(base):
 @pytest.fixture(scope="module", autouse=True)
 def launched(base, run_dir):
     """Both servers start with the module, so they compile while the in-process
-    tests run: ``first`` (case I, with the calibration) and ``second`` (a token on
-    its command line, restoring the first's checkpoint later)."""
+    tests run: ``first`` (case I, with the calibration) and ``second`` (its token in
+    a ``--token-file``, restoring the first's checkpoint later)."""
+    (base / "token.txt").write_text("s3cret\n")
     servers = {
         "first": Served(["--port", "0", "--run-dir", str(run_dir), "--case", "I",
                          "--calibration", str(base / "cal.txt"), *TINY_ARGS],
                         base / "first.log", env_without_token()),
         "second": Served(["--port", "0", "--run-dir", str(base / "second"),
-                          "--case", "I", "--token", "s3cret", *TINY_ARGS],
+                          "--case", "I", "--token-file", str(base / "token.txt"),
+                          *TINY_ARGS],
                          base / "second.log", env_without_token()),
     }
     yield servers
@@ -544,7 +531,9 @@ def test_served_faults(first):
         assert "Traceback" not in info.value.faultString
     with pytest.raises(xmlrpc.client.Fault) as info:
         c.no_such_method(1)
-    assert "not supported" in info.value.faultString
+    assert info.value.faultCode == protocol.BAD_ARGUMENT
+    assert "no_such_method" in info.value.faultString
+    assert "request_stochastic_action" in info.value.faultString  # the known ones
     with pytest.raises(xmlrpc.client.Fault) as info:
         c.train()
     assert info.value.faultCode == protocol.BAD_ARGUMENT
@@ -581,7 +570,8 @@ def test_second_server_restores_with_token(first, launched, base, run_dir):
         pytest.skip("needs test_served_episodes_string_and_voltage_modes")
     second = launched["second"].ready()
     manifest = (base / "second" / "config.json").read_text()
-    assert "s3cret" not in manifest  # the token is never stored
+    assert "s3cret" not in manifest  # the token is never stored; its file's path is
+    assert json.loads(manifest)["options"]["token_file"] == str(base / "token.txt")
     # The second server's run folder gets the first one's checkpoint.
     shutil.copytree(run_dir / "checkpoints", base / "second" / "checkpoints")
     with pytest.raises(xmlrpc.client.ProtocolError) as info:
@@ -595,6 +585,49 @@ def test_second_server_restores_with_token(first, launched, base, run_dir):
     assert c.request_deterministic_action("0.05_1.05") == reference
 
 
+def test_served_one_client_per_episode(first):
+    """Issue 18: two clients' requests were interleaved into one record and one
+    filter. An episode belongs to the client that started it: another one's
+    request, train or save_eval is a WRONG_STATE fault naming the owner and the
+    episode. A client that sends no X-Jaxflow-Client header (the published ones) is
+    its host, and a lone such client is served as before."""
+    a, b = first.client(own_id=True), first.client(own_id=True)
+    plain = xmlrpc.client.ServerProxy(first.url)  # no header: "host 127.0.0.1"
+    assert first.client().init(-1) is False  # the shared lab's last episode ends
+    assert a.init(-1) is False
+    # Outside an episode, the policy answers anyone (nothing recorded).
+    assert isinstance(b.request_deterministic_action("0.1_1.0"), str)
+    assert a.start_episode(-1) is True
+    a.request_stochastic_action("0.1_1.0")
+    owner, other = f"client {rpc.client_id(a)}", f"client {rpc.client_id(b)}"
+    for method, args in (("request_stochastic_action", ("0.1_1.0",)),
+                         ("request_deterministic_action", ("0.1_1.0",)),
+                         ("train", (0,)), ("save_eval", (9, 0))):
+        with pytest.raises(xmlrpc.client.Fault) as info:
+            getattr(b, method)(*args)
+        message = info.value.faultString
+        assert info.value.faultCode == protocol.WRONG_STATE, message
+        assert f"episode 1 belongs to another client ({owner})" in message
+        assert f"not to {other}" in message and method in message
+    a.request_stochastic_action("0.1_1.0")  # the owner goes on
+    # Nor may another client end the owner's unfinished episode by starting one.
+    with pytest.raises(xmlrpc.client.Fault) as info:
+        plain.start_episode(-1)
+    assert info.value.faultCode == protocol.WRONG_STATE
+    assert f"episode 1 of another client ({owner}) is in progress" in (
+        info.value.faultString)
+    # Once the owner's episode is handed to train, another client may start; the
+    # former owner is then refused, naming it.
+    assert a.train(0) is True
+    assert plain.start_episode(-1) is True
+    for i in range(3):
+        assert isinstance(plain.request_stochastic_action(f"0.{i}_1.0"), str)
+    with pytest.raises(xmlrpc.client.Fault) as info:
+        a.request_stochastic_action("0.1_1.0")
+    assert "belongs to another client (host 127.0.0.1)" in info.value.faultString
+    assert plain.save_eval(9, 0) is True
+
+
 def test_bad_options_exit_2(tmp_path):
     bad_cal = tmp_path / "bad_cal.txt"
     np.savetxt(bad_cal, CAL[:5])
@@ -603,7 +636,9 @@ def test_bad_options_exit_2(tmp_path):
              (["--batch", "0"], "batch_size"),
              (["--calibration", "/no/such/file"], "no file"),
              (["--calibration", str(bad_cal)], "6x6"),
-             (["--explore-std", "-1"], "explore_std")]
+             (["--explore-std", "-1"], "explore_std"),
+             (["--token-file", str(tmp_path / "none.txt")], "cannot read"),
+             (["--token", "x", "--token-file", str(bad_cal)], "not both")]
     procs = [  # concurrently: each pays the interpreter and jax import
         subprocess.Popen(
             [sys.executable, "-m", "agents.serve", "--port", "0", "--run-dir",

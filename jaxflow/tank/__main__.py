@@ -55,14 +55,19 @@ def _parser() -> argparse.ArgumentParser:
             "        --drive-agent http://127.0.0.1:8000/ --episodes 3\n\n"
             "The emulator writes no run folder: --log PATH appends its JSON-lines\n"
             "events to PATH (its folder must exist); the drive mode prints one\n"
-            "JSON line per episode (--no-progress: none), --json PATH writes them."
+            "JSON line per episode (--no-progress: none), --json PATH writes them.\n\n"
+            "The shared token (required to bind any address but loopback, and to\n"
+            "reach an agent server that has one): --token-file PATH or\n"
+            "$JAXFLOW_TOKEN; --token TOKEN works too, but every user of the\n"
+            "machine sees it in `ps`."
         ),
         formatter_class=_HelpFormatter,
     )
     p.add_argument(
         "--host",
         default="127.0.0.1",
-        help="address to bind (others than loopback need --token)",
+        help="address to bind, IPv4 or IPv6 (127.0.0.1, ::1 and localhost are "
+        "loopback; any other needs the token)",
     )
     p.add_argument(
         "--port",
@@ -70,11 +75,7 @@ def _parser() -> argparse.ArgumentParser:
         default=8001,
         help="port (beside protocol A's 8000; 0: pick a free one)",
     )
-    p.add_argument(
-        "--token",
-        default=None,
-        help="shared token (HTTP basic-auth password; default $JAXFLOW_TOKEN)",
-    )
+    rpc.add_token_arguments(p)
     p.add_argument(
         "--speedup",
         type=float,
@@ -255,9 +256,17 @@ def _check_options(args, p) -> None:
     _check_file(p, "--json", args.json)
 
 
+def _token(args, p) -> str | None:
+    """The token of ``--token``, ``--token-file`` or $JAXFLOW_TOKEN (rpc.token_from)."""
+    try:
+        return rpc.token_from(args.token, args.token_file)
+    except ValueError as err:
+        p.error(str(err))
+
+
 def _main_serve(args, p) -> int:
     facts = _facts_from(args, p)
-    token = args.token or os.environ.get("JAXFLOW_TOKEN") or None
+    token = _token(args, p)
     try:
         rpc.check_bind(args.host, token)
     except ValueError as err:
@@ -311,7 +320,9 @@ def _main_serve(args, p) -> int:
         speedup=args.speedup,
         backend=args.backend,
     )
-    print(f"tank emulator listening on http://{args.host}:{server.port}/", flush=True)
+    print(
+        f"tank emulator listening on {rpc.url_for(args.host, server.port)}", flush=True
+    )
     try:
         server.serve_forever(poll_interval=0.2)
     except KeyboardInterrupt:
@@ -338,7 +349,7 @@ def _main_drive(args, p) -> int:
             cal = load_calibration(args.calibration)
         except ValueError as err:
             p.error(str(err))
-    token = args.token or os.environ.get("JAXFLOW_TOKEN") or None
+    token = _token(args, p)
     try:
         rpc.connect(args.drive_agent, token=token)
     except ValueError as err:

@@ -10,6 +10,10 @@ machine - idle, towing (still, then live), finished, returning, aborted - served
 tank owns the clock: ``tank.step`` returns at the next control tick (tank time runs
 ``speedup`` times faster than wall time), or at once with ``--lockstep``. A watchdog
 zeroes the motors if the agent falls silent for three control intervals while live.
+One client per tow: ``tank.start_episode`` leases the tow (a random ``lease`` string
+beside ``episode``); a ``tank.step`` or ``tank.end_episode`` carrying another lease is
+refused with a WRONG_STATE fault naming the owner's episode, and one carrying none is
+served as the table of ``TANK_PROTOCOL.md`` has it. ``tank.stop`` is open to anyone.
 
 The physics is :class:`jaxflow.tank.surrogate.TankSurrogate` by default, or the
 project's CFD environment (:class:`jaxflow.tank.cfd.CfdBackend`; slow, imports JAX).
@@ -19,9 +23,12 @@ The other link's lab client is :mod:`jaxflow.tank.lab`.
 from __future__ import annotations
 
 import dataclasses
+import hmac
 import json
 import math
 import os
+import re
+import secrets
 import threading
 import time
 import xmlrpc.client
@@ -39,6 +46,8 @@ IDLE, TOWING, FINISHED, RETURNING, ABORTED = (
     "returning",
     "aborted",
 )
+#: The form of the leases this tank hands out (``secrets.token_hex(16)``).
+LEASE_FORM = re.compile(r"[0-9a-f]{32}")
 
 
 class EventLog:
@@ -83,8 +92,10 @@ class TankEmulator:
 
     Methods named as on the wire (``tank_step`` is ``tank.step``) take positional
     arguments as XML-RPC delivers them and raise :func:`jaxflow.tank.rpc.fault` faults:
-    BAD_ARGUMENT for a malformed call, WRONG_STATE naming the state, ABORTED saying
-    why. They return plain Python types only (XML-RPC cannot marshal numpy's).
+    BAD_ARGUMENT for a malformed call, WRONG_STATE naming the state (or the owner's
+    episode, for a call with another tow's lease), ABORTED saying why. They return
+    plain Python types only (XML-RPC cannot marshal numpy's). The lease is never
+    logged: the log says only whether a call carried it.
     Episodes are numbered from 1; ``samples`` counts every DAQ sample of the tow,
     the still part included.
     """
@@ -139,6 +150,8 @@ class TankEmulator:
         self._live_wall: float | None = None  # wall clock when control went live
         self._pending = 0  # tank.step calls in progress (the agent is not silent)
         self._reason = ""
+        self._lease: str | None = None  # the tow's lease, until tank.end_episode
+        self._steps_leased = self._steps_bare = 0  # tank.step calls served, this tow
         self._closed = threading.Event()
         self._kick = threading.Event()  # wakes the monitor when a tow starts
         period = self._interval_wall / 10 if not self.lockstep else watchdog_s / 20
@@ -169,10 +182,11 @@ class TankEmulator:
         where the agent's critic updates overlap the two-minute pause)."""
         self._no_arguments("tank.start_episode", args)
         with self._cond:
-            now = self._refresh()
-            if self._state == ABORTED:
-                # The aborted tow still has to end and the carriage to come back.
-                self._end_tow(now, implicit=True)
+            self._refresh()
+            # An aborted tow is refused like a finished one, not ended here: its
+            # owner may not have seen the abort yet (it learns of it at its next
+            # tank.step), and a start from anyone would silently end that tow;
+            # the owner acknowledges it with tank.end_episode, as the fault says.
             while self._state == RETURNING:
                 self._cond.wait(max(self._return_end - self._clock(), 0.0) + 1e-4)
                 self._refresh()
@@ -180,7 +194,9 @@ class TankEmulator:
                 self._refuse(
                     protocol.WRONG_STATE,
                     "tank.start_episode",
-                    f"the tank is {self._state_words()}; call tank.end_episode first",
+                    # Not "call tank.end_episode": the tow may be another client's.
+                    f"the tank is {self._state_words()}; the client that started the "
+                    "tow ends it with tank.end_episode",
                 )
             self._episode += 1
             self.backend.reset()
@@ -190,6 +206,8 @@ class TankEmulator:
             self._t0 = self._last_seen = self._clock()
             self._live_wall = None
             self._reason = ""
+            self._lease = secrets.token_hex(16)
+            self._steps_leased = self._steps_bare = 0
             self._state = TOWING
             self._kick.set()
             self._log("start_episode", episode=self._episode, tank_t=0.0)
@@ -197,11 +215,13 @@ class TankEmulator:
                 self._live_wall = self._t0
                 self._log("live", episode=self._episode, tank_t=0.0)
             self._cond.notify_all()
-            return {"episode": int(self._episode)}
+            return {"episode": int(self._episode), "lease": self._lease}
 
     def tank_step(self, *args) -> dict:
         """Apply ``(a1, a2)``, wait for the next tick, return the interval just ended
-        as ``{t, cd, cl, live, done}`` (protocol T ``tank.step``)."""
+        as ``{t, cd, cl, live, done}`` (protocol T ``tank.step``); ``(a1, a2,
+        lease)`` from the tow's owner."""
+        args, lease = protocol.split_lease(args, 2)
         with self._cond:
             now = self._refresh()
             if self._state in (IDLE, RETURNING):
@@ -210,9 +230,14 @@ class TankEmulator:
                     "tank.step",
                     f"the tank is {self._state_words()}; call tank.start_episode first",
                 )
+            self._check_owner("tank.step", lease)
             if self._state == ABORTED:
                 self._refuse(protocol.ABORTED, "tank.step", self._aborted_words())
             a1, a2 = self._check_action(args)
+            if lease is None:
+                self._steps_bare += 1
+            else:
+                self._steps_leased += 1
             if self._state == FINISHED:
                 return self._after_tow()
             self._pending += 1
@@ -240,8 +265,16 @@ class TankEmulator:
             return dict(record)
 
     def tank_end_episode(self, *args) -> dict:
-        """Stop the motors, end the tow, start the carriage's return."""
-        self._no_arguments("tank.end_episode", args)
+        """Stop the motors, end the tow, start the carriage's return; ``(lease)``
+        from the tow's owner."""
+        args, lease = protocol.split_lease(args, 0)
+        if args:
+            self._refuse(
+                protocol.BAD_ARGUMENT,
+                "tank.end_episode",
+                "takes no arguments, or the lease that tank.start_episode gave; got "
+                f"{len(args)}",
+            )
         with self._cond:
             now = self._refresh()
             if self._state in (IDLE, RETURNING):
@@ -250,7 +283,8 @@ class TankEmulator:
                     "tank.end_episode",
                     f"the tank is {self._state_words()}; no tow to end",
                 )
-            return self._end_tow(now, implicit=False)
+            self._check_owner("tank.end_episode", lease)
+            return self._end_tow(now, leased=lease is not None)
 
     def tank_stop(self, *args) -> bool:
         """Emergency stop: motors to zero now, from any state; a running tow is
@@ -337,13 +371,13 @@ class TankEmulator:
             self._abort(f"the physics backend failed: {type(err).__name__}: {err}")
             self._refuse(protocol.ABORTED, "tank.step", self._aborted_words())
         self._k = k + 1
-        record = {
-            "t": float(self._k / facts.control_hz),
-            "cd": float(out["cd"]),
-            "cl": float(out["cl"]),
-            "live": bool(live),
-            "done": bool(self._k >= facts.n_intervals),
-        }
+        record = protocol.step_reply(
+            t=self._k / facts.control_hz,
+            cd=out["cd"],
+            cl=out["cl"],
+            live=live,
+            done=self._k >= facts.n_intervals,
+        )
         self._records.append(record)
         if self._k == facts.n_still and self._live_wall is None:
             # Control goes live at the start of the next interval.
@@ -368,20 +402,21 @@ class TankEmulator:
 
     def _after_tow(self) -> dict:
         last = self._records[-1]
-        return {
-            "t": float(self.facts.n_intervals / self.facts.control_hz),
-            "cd": last["cd"],
-            "cl": last["cl"],
-            "live": False,
-            "done": True,
-        }
+        return protocol.step_reply(
+            t=self.facts.n_intervals / self.facts.control_hz,
+            cd=last["cd"],
+            cl=last["cl"],
+            live=False,
+            done=True,
+        )
 
-    def _end_tow(self, now: float, *, implicit: bool) -> dict:
+    def _end_tow(self, now: float, *, leased: bool = False) -> dict:
         if self._state == TOWING and not self.lockstep:
             self._catch_up(self._tick_index(now))
         self._motors = (0.0, 0.0)
         ended = self._state
         self._state = RETURNING
+        self._lease = None  # the lease ends with its tow
         self._return_end = now + self.facts.reset_s / self.speedup
         samples = self._samples()
         self._log(
@@ -390,8 +425,10 @@ class TankEmulator:
             state=ended,
             tank_t=self._k / self.facts.control_hz,
             samples=samples,
-            implicit=implicit,
             reason=self._reason or None,
+            leased=leased,
+            steps_leased=self._steps_leased,
+            steps_bare=self._steps_bare,
         )
         self._cond.notify_all()
         return {"episode": int(self._episode), "samples": int(samples)}
@@ -495,23 +532,36 @@ class TankEmulator:
             )
 
     def _check_action(self, args) -> tuple[float, float]:
-        if len(args) != 2:
+        try:
+            return protocol.check_action(args)
+        except protocol.PayloadError as err:
+            self._refuse(
+                protocol.BAD_ARGUMENT, "tank.step", f"{err}; {self._motor_words()}"
+            )
+
+    def _check_owner(self, method: str, lease: str | None) -> None:
+        """One client per tow (TANK_PROTOCOL.md): a call without a lease is served as
+        the table has it; one with a lease must carry this tow's. Call with the lock
+        held, in a state with a tow (towing, finished, aborted)."""
+        if lease is None:
+            return
+        if not LEASE_FORM.fullmatch(lease):
+            # Not a lease this tank hands out: a malformed call, not a rival client.
             self._refuse(
                 protocol.BAD_ARGUMENT,
-                "tank.step",
-                f"takes two arguments (a1, a2), got {len(args)}; {self._motor_words()}",
+                method,
+                "the last argument must be the lease that tank.start_episode "
+                f"returned (32 hex digits), got a string of {len(lease)} characters",
             )
-        for name, a in zip(("a1", "a2"), args, strict=True):
-            ok = is_real(a) and math.isfinite(a) and -1 <= a <= 1
-            if not ok:
-                shown = repr(a) if is_real(a) else type(a).__name__
-                self._refuse(
-                    protocol.BAD_ARGUMENT,
-                    "tank.step",
-                    f"{name} must be a finite number in [-1, 1] (eps / eps_max), got "
-                    f"{shown[:40]}; {self._motor_words()}",
-                )
-        return float(args[0]), float(args[1])
+        if self._lease is None or not hmac.compare_digest(lease, self._lease):
+            self._refuse(
+                protocol.WRONG_STATE,
+                method,
+                f"tow {self._episode} belongs to another client: the lease given is "
+                f"not the one tank.start_episode gave for it (the tank is "
+                f"{self._state_words()}); it stays its owner's: start yours once it "
+                "has ended",
+            )
 
     def _motor_words(self) -> str:
         m1, m2 = self._motors

@@ -90,10 +90,14 @@ class TankLinkLost(TankError):
 class TankClient:
     """Protocol T calls with retries: the host side of :class:`TankEnv`.
 
-    Connection errors (refused, reset, timed out) are retried ``retries`` times
-    with exponential backoff from ``backoff_s``; an XML-RPC fault is the tank's
-    answer and is not retried. ``start_timeout_s`` bounds ``tank.start_episode``,
-    which waits for the carriage to return.
+    Connection errors (refused, reset, timed out) and a busy tank (HTTP 503: all its
+    connections taken) are retried ``retries`` times with exponential backoff from
+    ``backoff_s``; an XML-RPC fault is the tank's answer and is not retried; any
+    other HTTP refusal (401: not the tank's token) is a :class:`TankLinkLost` at
+    once. ``start_timeout_s`` bounds ``tank.start_episode``, which waits for the
+    carriage to return. The token travels in a header only (``rpc.connect``), and
+    every error text is scrubbed of it (``rpc.scrub``): errors end up in run
+    folders.
     """
 
     def __init__(
@@ -108,10 +112,14 @@ class TankClient:
     ):
         if retries < 0 or backoff_s < 0 or timeout_s <= 0:
             raise ValueError("retries, backoff_s must be >= 0 and timeout_s > 0")
-        self.url = url
-        self.retries, self.backoff_s = int(retries), float(backoff_s)
         self._proxy = rpc.connect(url, token=token, timeout=timeout_s)
         self._slow = rpc.connect(url, token=token, timeout=start_timeout_s)
+        self.url = url  # checked by rpc.connect: no credentials in it
+        self.retries, self.backoff_s = int(retries), float(backoff_s)
+        self._token = token or None
+
+    def _scrub(self, text: str) -> str:
+        return rpc.scrub(text, self._token)
 
     def call(self, method: str, *args, slow: bool = False):
         proxy = self._slow if slow else self._proxy
@@ -121,27 +129,40 @@ class TankClient:
                 return getattr(proxy, method)(*args)
             except xmlrpc.client.Fault:
                 raise
+            except xmlrpc.client.ProtocolError as err:
+                if not rpc.is_busy(err):
+                    hint = ""
+                    if err.errcode in (401, 403):
+                        hint = (
+                            ": the token is missing or not the tank's; give it with "
+                            "--token-file or JAXFLOW_TOKEN"
+                        )
+                    raise TankLinkLost(
+                        self._scrub(
+                            f"lost the tank at {self.url}: it refused {method} "
+                            f"(HTTP {err.errcode} {err.errmsg}{hint}); restart the "
+                            "run with --resume to go on from the last checkpoint"
+                        )
+                    ) from None
+                last = err
             except (OSError, http.client.HTTPException) as err:  # incl. timeouts
                 last = err
-                if attempt < self.retries:
-                    time.sleep(delay)
-                    delay *= 2
+            if attempt < self.retries:
+                time.sleep(delay)
+                delay *= 2
         raise TankLinkLost(
-            f"lost the tank at {self.url}: {method} failed {self.retries + 1} times "
-            f"({type(last).__name__}: {last}); restart the run with --resume to go "
-            "on from the last checkpoint"
+            self._scrub(
+                f"lost the tank at {self.url}: {method} failed {self.retries + 1} "
+                f"times ({type(last).__name__}: {last}); restart the run with "
+                "--resume to go on from the last checkpoint"
+            )
         )
 
     def info(self) -> dict:
-        info = self.call("tank.info")
-        missing = [k for k in protocol.TANK_INFO_FIELDS if k not in info]
-        if missing:
-            raise ValueError(f"tank.info at {self.url} lacks {missing}")
-        if info["protocol"] != "T1":
-            raise ValueError(
-                f"the tank at {self.url} speaks protocol {info['protocol']!r}, not T1"
-            )
-        return info
+        try:
+            return protocol.check_info(self.call("tank.info"))
+        except protocol.PayloadError as err:
+            raise ValueError(f"the tank at {self.url}: {err}") from None
 
 
 class TankState(NamedTuple):
@@ -182,6 +203,7 @@ class TankEnv:
         self._dry = False
         self._failed: TankError | None = None
         self._towing = False
+        self._lease: str | None = None  # the tow's lease, where the tank gave one
         self._episodes = 0
         #: One record per tow (host wall times): when start_episode was called,
         #: when the tow started and ended, and how it ended.
@@ -262,18 +284,22 @@ class TankEnv:
     def still_tow(self, late_s: float) -> np.ndarray:
         """One whole tow at zero rotation, on the host (not jitted): the drag of
         every interval ending at ``t >= late_s``, e.g. for Cd0 of eta."""
-        self.client.call("tank.start_episode", slow=True)
-        cd = []
+        started = self.client.call("tank.start_episode", slow=True)
+        lease, cd = (), []  # the lease, sent where the tank gave one
         try:
+            given = protocol.check_start_reply(started)[1]
+            lease = () if given is None else (given,)
             while True:
-                out = self.client.call("tank.step", 0.0, 0.0)
+                out = protocol.check_step_reply(
+                    self.client.call("tank.step", 0.0, 0.0, *lease)
+                )
                 if out["t"] >= late_s - 1e-9 and out["live"]:
                     cd.append(float(out["cd"]))
                 if out["done"]:
                     break
         finally:
             with contextlib.suppress(Exception):
-                self.client.call("tank.end_episode")
+                self.client.call("tank.end_episode", *lease)
         if not cd:
             raise ValueError(f"the tow had no live interval after t = {late_s} s")
         return np.asarray(cd)
@@ -302,6 +328,11 @@ class TankEnv:
         return out
 
     # -- host side (never raises: a status goes back with the result) -------------
+    def _leased(self, *args) -> tuple:
+        """``args`` and the tow's lease, where the tank gave one (protocol T, "One
+        client per tow"); a tank that gives none gets the table's arguments."""
+        return args if self._lease is None else (*args, self._lease)
+
     def _fail(self, err: TankError, status: int) -> int:
         if self._failed is None:
             self._failed = err
@@ -310,7 +341,8 @@ class TankEnv:
         if self._towing:  # best effort: send the carriage back, motors off
             self._towing = False
             with contextlib.suppress(Exception):
-                self.client.call("tank.end_episode")
+                self.client.call("tank.end_episode", *self._leased())
+        self._lease = None
         return status
 
     def _reset_host(self):
@@ -322,21 +354,25 @@ class TankEnv:
             if self._towing:  # a tow left running (an aborted episode)
                 self._towing = False
                 with contextlib.suppress(xmlrpc.client.Fault):
-                    self.client.call("tank.end_episode")
+                    self.client.call("tank.end_episode", *self._leased())
+            self._lease = None
             called = time.time()
             started = self.client.call("tank.start_episode", slow=True)
-            self._towing = True
+            self._towing = True  # before the checks: a bad reply still ends the tow
+            episode, self._lease = protocol.check_start_reply(started)
             self.tows.append(
                 {
                     "tow": len(self.tows) + 1,
-                    "episode": int(started.get("episode", -1)),
+                    "episode": episode,
                     "start_called": called,
                     "started": time.time(),
                 }
             )
             still = float(self.facts["still_s"])
             while True:  # the still part: zero rotation until control goes live
-                out = self.client.call("tank.step", 0.0, 0.0)
+                out = protocol.check_step_reply(
+                    self.client.call("tank.step", *self._leased(0.0, 0.0))
+                )
                 obs = np.asarray([out["cd"], out["cl"]], np.float32)
                 if out["t"] >= still - 0.5 * self.control_dt or out["done"]:
                     break
@@ -385,9 +421,11 @@ class TankEnv:
             return result(zeros, 0.0, False, True, ABORTED)
         a1, a2 = (float(x) for x in np.asarray(a12, np.float64))
         try:
-            out = self.client.call("tank.step", a1, a2)
+            out = protocol.check_step_reply(
+                self.client.call("tank.step", *self._leased(a1, a2))
+            )
             obs = np.asarray([out["cd"], out["cl"]], np.float32)
-            if not np.all(np.isfinite(obs)):
+            if not np.all(np.isfinite(obs)):  # finite doubles beyond float32
                 raise ValueError(f"the tank sent non-finite forces {out}")
             last = k + 1 >= self.n_actions
             if out["done"] and not last:
@@ -403,7 +441,8 @@ class TankEnv:
                 return result(zeros, out["t"], False, True, status)
             if last:
                 self._towing = False
-                ended = self.client.call("tank.end_episode")
+                ended = self.client.call("tank.end_episode", *self._leased())
+                self._lease = None
                 self._episodes = int(ended.get("episode", self._episodes + 1))
                 if self.tows:
                     self.tows[-1].update(

@@ -11,17 +11,23 @@ Unlike the published client, a fault or a malformed reply stops the run with an
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import xmlrpc.client
-from decimal import Decimal
 
 import numpy as np
 
 from jaxflow.tank import rpc
 from jaxflow.tank.calibration import coefficients_to_volts, example_calibration
 from jaxflow.tank.emulator import EventLog
-from jaxflow.tank.protocol import TankFacts, is_real
+from jaxflow.tank.protocol import (  # java_double_str: the name lab had for it
+    PayloadError,
+    TankFacts,
+    is_real,
+    java_double_str,
+    parse_action,
+)
 from jaxflow.tank.surrogate import DEFAULT_NOISE_STD, TankSurrogate
 
 
@@ -30,82 +36,56 @@ class AgentError(RuntimeError):
     published client applied zero rotation instead, silently)."""
 
 
-def java_double_str(x: float) -> str:
-    """``x`` as Java's ``Double.toString`` prints it, as the published simulation
-    client sends states: the shortest digits that round-trip, decimal notation for
-    1e-3 <= |x| < 1e7 (``"0.123"``, ``"100.0"``), else ``"1.2E-4"``, ``"1.0E7"``."""
-    x = float(x)
-    if math.isnan(x):
-        return "NaN"
-    if math.isinf(x):
-        return "Infinity" if x > 0 else "-Infinity"
-    sign = "-" if math.copysign(1.0, x) < 0 else ""
-    if x == 0:
-        return sign + "0.0"
-    # repr gives the shortest round-tripping digits (as Java does since JDK 19).
-    digits_t, exp = Decimal(repr(abs(x))).normalize().as_tuple()[1:]
-    digits = "".join(map(str, digits_t))
-    point = len(digits) + exp  # value = 0.DIGITS x 10^point
-    if 1e-3 <= abs(x) < 1e7:
-        if point <= 0:
-            return f"{sign}0.{'0' * -point}{digits}"
-        whole = digits[:point].ljust(point, "0")
-        frac = digits[point:] or "0"
-        return f"{sign}{whole}.{frac}"
-    return f"{sign}{digits[0]}.{digits[1:] or '0'}E{point - 1}"
-
-
 def _parse_action(reply, mode: str, where: str) -> tuple[float, float]:
-    """The agent's ``[a1, a2]`` (voltage mode) or ``"a1_a2"`` (string mode), checked:
-    two finite numbers in [-1, 1], or AgentError naming what is wrong."""
-    if mode == "string":
-        if not isinstance(reply, str):
-            raise AgentError(
-                f"{where}: expected a string 'a1_a2', got {type(reply).__name__}"
-            )
-        parts = reply.split("_")
-        if len(parts) != 2:
-            raise AgentError(f"{where}: expected 'a1_a2', got {reply[:80]!r}")
-        try:
-            values = [float(p) for p in parts]
-        except ValueError:
-            raise AgentError(
-                f"{where}: 'a1_a2' must hold two numbers, got {reply[:80]!r}"
-            ) from None
-    else:
-        if not isinstance(reply, list | tuple) or len(reply) != 2:
-            raise AgentError(
-                f"{where}: expected a list [a1, a2], got {str(reply)[:80]}"
-            )
-        if not all(is_real(v) for v in reply):
-            raise AgentError(f"{where}: [a1, a2] must be numbers, got {reply!r:.80}")
-        values = [float(v) for v in reply]
-    for name, v in zip(("a1", "a2"), values, strict=True):
-        if not (math.isfinite(v) and -1.0 <= v <= 1.0):
-            raise AgentError(
-                f"{where}: {name} = {v!r} is not a finite number in [-1, 1]"
-            )
-    return values[0], values[1]
+    """The agent's ``[a1, a2]`` (voltage mode) or ``"a1_a2"`` (string mode), checked
+    by ``protocol.parse_action``: two finite numbers in [-1, 1], or AgentError
+    naming what is wrong."""
+    try:
+        return parse_action(reply, mode)
+    except PayloadError as err:
+        raise AgentError(f"{where}: {err}") from None
 
 
-def _call(proxy, method: str, *args, where: str, wait_s: float = 0.0):
+def _call(proxy, method: str, *args, where: str, wait_s: float = 0.0, token=None):
     """One call; refused connections are retried for ``wait_s`` seconds (a lab
-    client started beside its agent server waits while the server compiles)."""
+    client started beside its agent server waits while the server compiles). The
+    error's text is scrubbed of ``token`` (it goes to the log and the terminal)."""
     deadline = time.monotonic() + wait_s
     while True:
         try:
             return getattr(proxy, method)(*args)
         except ConnectionRefusedError as err:
             if time.monotonic() >= deadline:
-                raise AgentError(f"{where}: calling {method} failed: {err}") from None
+                raise AgentError(
+                    rpc.scrub(f"{where}: calling {method} failed: {err}", token)
+                ) from None
             time.sleep(0.25)
         except xmlrpc.client.Fault as err:
             raise AgentError(
-                f"{where}: the agent faulted on {method} (code {err.faultCode}): "
-                f"{err.faultString}"
+                rpc.scrub(
+                    f"{where}: the agent faulted on {method} (code {err.faultCode}): "
+                    f"{err.faultString}",
+                    token,
+                )
             ) from None
-        except (OSError, xmlrpc.client.ProtocolError) as err:
-            raise AgentError(f"{where}: calling {method} failed: {err}") from None
+        except xmlrpc.client.ProtocolError as err:
+            hint = ""
+            if err.errcode in (401, 403):
+                hint = (
+                    " (the token is missing or not the agent's: give it with "
+                    "--token-file or JAXFLOW_TOKEN)"
+                )
+            raise AgentError(
+                rpc.scrub(
+                    f"{where}: the agent refused {method}: HTTP {err.errcode} "
+                    f"{err.errmsg}{hint}",
+                    token,
+                )
+            ) from None
+        except OSError as err:
+            raise AgentError(
+                rpc.scrub(f"{where}: calling {method} failed: {err}", token)
+            ) from None
 
 
 def _expect_true(reply, method: str, where: str) -> None:
@@ -177,13 +157,14 @@ def drive_agent(
     # which is why the lab tares at rest before every tow.
     offset0 = sensor_rng.uniform(-0.5, 0.5, 6)
     proxy = rpc.connect(url, token=token, timeout=timeout)
+    call = functools.partial(_call, token=token)
     interval_wall = 0.0 if lockstep else facts.dt / speedup
     results: list[dict] = []
 
     start = -1 if resume_from is None else int(resume_from)
     # A lab client started beside its agent server waits for it to listen (the
     # server compiles its programs first); any other failure is final.
-    resumed = _call(proxy, "init", start, where="init", wait_s=min(timeout, 60.0))
+    resumed = call(proxy, "init", start, where="init", wait_s=min(timeout, 60.0))
     if not isinstance(resumed, bool) or (resume_from is not None and not resumed):
         raise AgentError(
             f"init({start}): the agent answered {resumed!r:.80}; expected "
@@ -208,7 +189,7 @@ def drive_agent(
             tare = -1
         t_start = time.monotonic()
         _expect_true(
-            _call(proxy, "start_episode", tare, where=where), "start_episode", where
+            call(proxy, "start_episode", tare, where=where), "start_episode", where
         )
         events("start_episode", episode=index, kind=kind)
         t0 = time.monotonic()
@@ -225,7 +206,7 @@ def drive_agent(
                         f"{java_double_str(out['cl'])}_{java_double_str(out['cd'])}"
                     )
                 at = f"{where}, t = {out['t']:.1f} s"
-                reply = _call(proxy, method, payload, where=at)
+                reply = call(proxy, method, payload, where=at)
                 command = _parse_action(reply, mode, f"{at}: {method}")
                 cds.append(out["cd"])
                 cls.append(out["cl"])
@@ -241,11 +222,11 @@ def drive_agent(
         ret = float(np.sum(-np.sign(cd_c) * cd_c**2 - 0.1 * cl_c**2))
         if deterministic:
             _expect_true(
-                _call(proxy, "save_eval", index, 0, where=where), "save_eval", where
+                call(proxy, "save_eval", index, 0, where=where), "save_eval", where
             )
         else:
-            _expect_true(_call(proxy, "train", updates, where=where), "train", where)
-            _expect_true(_call(proxy, "save", 0, where=where), "save", where)
+            _expect_true(call(proxy, "train", updates, where=where), "train", where)
+            _expect_true(call(proxy, "save", 0, where=where), "save", where)
         result = {
             "episode": index,
             "kind": kind,

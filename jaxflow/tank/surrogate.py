@@ -40,9 +40,10 @@ plausibly in between. What it reproduces (its calibration targets):
   averages have a std of 0.3 by default (the variance R = 11 that the published
   code's Kalman filter assumes, std 3.32, left TD3 nowhere near the optimum after
   the tows in which the paper's case I converged; see ``DEFAULT_NOISE_STD``);
-* the sensor's raw voltages (:func:`coefficients_to_volts`,
-  :func:`volts_to_coefficients`): the published server's conversion, a 6x6 calibration
-  matrix to pounds-force, then newtons, then coefficients with 0.5 rho U^2 D L.
+* the sensor's raw voltages are :mod:`jaxflow.tank.calibration`'s
+  (``coefficients_to_volts``, ``volts_to_coefficients``): the published server's
+  conversion, a 6x6 calibration matrix to pounds-force, then newtons, then
+  coefficients with 0.5 rho U^2 D L.
 """
 
 from __future__ import annotations
