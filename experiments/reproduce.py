@@ -721,7 +721,10 @@ def block(
     wall: float,
     small: bool,
     run_dir: pathlib.Path,
+    machine_text: str | None = None,
 ) -> str:
+    """The study's framed block; ``machine_text`` the machine that ran it (as the
+    run recorded it; None: this one)."""
     flags = " --small" if small else ""
     body = study.tables(folder, parts)
     return (
@@ -734,7 +737,7 @@ def block(
             )
             for p in parts
         )
-        + f". Machine: {machine()}. Wall time {wall / 60:.1f} min.\n\n"
+        + f". Machine: {machine_text or machine()}. Wall time {wall / 60:.1f} min.\n\n"
         f"{body.rstrip()}\n"
         f"<!-- /reproduce: {study.name} -->"
     )
@@ -785,6 +788,14 @@ def build_parser():
         help="replace the blocks of the same names in this file",
     )
     p.add_argument("--list", action="store_true", help="list the studies and stop")
+    p.add_argument(
+        "--tables-from",
+        type=cli.path,
+        default=None,
+        metavar="DIR",
+        help="compute nothing: write the blocks of DIR's finished studies (e.g. the "
+        "committed results/reproduce) to --into, or print them; DIR is only read",
+    )
     cli.add_run_arguments(p, run_dir_default="runs/reproduce-<time>")
     return p
 
@@ -818,6 +829,9 @@ def main(argv=None) -> int:
         for st in STUDIES.values():
             print(f"{st.name:24s} {st.what}")
         return 0
+    if any(a == "--tables-from" or a.startswith("--tables-from=") for a in argv):
+        with cli.errors(parser):
+            return tables_from(parser.parse_args(argv))
     with cli.errors(parser):
         prep = cli.prepare(
             parser,
@@ -835,6 +849,7 @@ def main(argv=None) -> int:
         with run:
             wall = dict(run.state.get("wall_s") or {})
             done = list(run.state.get("studies_done") or [])
+            machines = dict(run.state.get("machines") or {})
             bar = None
             if progress:
                 from tqdm.auto import tqdm
@@ -856,25 +871,20 @@ def main(argv=None) -> int:
                     if folder_status(folder / part.name) != "finished":
                         run_part(folder / part.name, part, progress=progress)
                 wall[name] = wall.get(name, 0.0) + time.perf_counter() - t0
+                machines[name] = machine()
                 if name not in done:
                     done.append(name)
                     if bar is not None:
                         bar.update(1)
-                run.progress(len(done), studies_done=done, wall_s=wall)
-                write_generated(run.path, settings, wall)
+                run.progress(
+                    len(done), studies_done=done, wall_s=wall, machines=machines
+                )
+                write_generated(run.path, settings, wall, machines)
             if bar is not None:
                 bar.close()
-            text = write_generated(run.path, settings, wall)
+            text = write_generated(run.path, settings, wall, machines)
             if prep.args.into is not None:
-                merged, missing = replace_blocks(
-                    prep.args.into.read_text(), read_blocks(text)
-                )
-                runs.atomic_write_text(prep.args.into, merged)
-                if missing:
-                    print(
-                        f"{prep.args.into}: no block for {', '.join(missing)} "
-                        "(add the framed lines where they belong)"
-                    )
+                write_into(prep.args.into, text)
             run.finish()
         total = sum(wall.values())
         print(
@@ -885,9 +895,13 @@ def main(argv=None) -> int:
     return 0
 
 
-def write_generated(
-    run_dir: pathlib.Path, settings: ReproduceSettings, wall: dict
+def generated(
+    run_dir: pathlib.Path,
+    settings: ReproduceSettings,
+    wall: dict,
+    machines: dict | None = None,
 ) -> str:
+    """The blocks of the finished studies (those with a wall time), in order."""
     blocks = []
     for name in settings.studies:
         if name not in wall:
@@ -895,10 +909,70 @@ def write_generated(
         study = STUDIES[name]
         folder = run_dir / name
         parts = study.parts(settings.small, folder)
-        blocks.append(block(study, folder, parts, wall[name], settings.small, run_dir))
-    text = "\n\n".join(blocks) + "\n"
+        blocks.append(
+            block(
+                study,
+                folder,
+                parts,
+                wall[name],
+                settings.small,
+                run_dir,
+                (machines or {}).get(name),
+            )
+        )
+    return "\n\n".join(blocks) + "\n"
+
+
+def write_generated(
+    run_dir: pathlib.Path,
+    settings: ReproduceSettings,
+    wall: dict,
+    machines: dict | None = None,
+) -> str:
+    text = generated(run_dir, settings, wall, machines)
     runs.atomic_write_text(run_dir / GENERATED, text)
     return text
+
+
+def write_into(path: pathlib.Path, text: str) -> None:
+    """Replace ``path``'s blocks by those of ``text``; name the ones it lacks."""
+    merged, missing = replace_blocks(path.read_text(), read_blocks(text))
+    runs.atomic_write_text(path, merged)
+    if missing:
+        print(
+            f"{path}: no block for {', '.join(missing)} "
+            "(add the framed lines where they belong)"
+        )
+
+
+def tables_from(args) -> int:
+    """``--tables-from DIR``: the blocks of DIR's finished studies, read only."""
+    folder = args.tables_from
+    manifest = runs.read_json(folder / runs.MANIFEST, what="reproduce manifest")
+    if manifest.get("command") != COMMAND:
+        raise runs.RunError(
+            f"--tables-from {folder}: a run of {manifest.get('command')!r}, not of "
+            f"{COMMAND}"
+        )
+    if args.into is not None and not args.into.is_file():
+        raise runs.RunError(f"--into {args.into}: no such file")
+    stored = manifest.get("settings") or {}
+    only = stored.get("only")
+    settings = ReproduceSettings(
+        None if only is None else tuple(only), bool(stored.get("small"))
+    )
+    state = manifest.get("state") or {}
+    done = set(state.get("studies_done") or [])
+    wall = {k: v for k, v in (state.get("wall_s") or {}).items() if k in done}
+    if not wall:
+        raise runs.RunError(f"--tables-from {folder}: no study has finished there")
+    text = generated(folder, settings, wall, state.get("machines"))
+    if args.into is None:
+        print(text, end="")
+    else:
+        write_into(args.into, text)
+        print(f"{args.into}: blocks of {', '.join(sorted(wall))} from {folder}")
+    return 0
 
 
 if __name__ == "__main__":

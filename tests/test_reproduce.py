@@ -97,6 +97,19 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
         if line.startswith(f"{target}: no block for ")
     ]
     assert len(note) == 1 and "sweep-paper" in note[0] and "main-paper" not in note[0]
+    # --tables-from: the same blocks from the folder alone, which it only reads
+    # (the resume above added its few seconds to the wall times: its blocks)
+    blocks = reproduce.read_blocks((out / reproduce.GENERATED).read_text())
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    target.write_text(
+        "a\n<!-- reproduce: sweep-paper -->\nold\n<!-- /reproduce: sweep-paper -->\nb\n"
+    )
+    assert reproduce.main(["--tables-from", str(out), "--into", str(target)]) == 0
+    assert target.read_text() == f"a\n{blocks['sweep-paper']}\nb\n"
+    capsys.readouterr()
+    assert reproduce.main(["--tables-from", str(out)]) == 0
+    assert reproduce.read_blocks(capsys.readouterr().out) == blocks
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
 
 
 def test_every_study_has_parts_at_both_sizes(tmp_path):
