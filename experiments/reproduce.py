@@ -241,6 +241,18 @@ def _per_episode(summary: dict, key: str) -> list[list]:
     return [[e + 1, *row] for e, row in enumerate(values)]
 
 
+def _study_source(source: str | None) -> str:
+    """``sweep /any/where/sweep-paper/sweep`` -> ``sweep DIR/sweep-paper/sweep``: the
+    study's sweep named inside the study folder, wherever the run was made."""
+    if not source:
+        return "static sweep"
+    kind, _, where = source.partition(" ")
+    path = pathlib.PurePath(where)
+    if kind == "sweep" and path.parent.name.startswith("sweep-"):
+        return f"sweep DIR/{path.parent.name}/{path.name}"
+    return source
+
+
 def main_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     s = _summary(folder / parts[0].name)
     n_seeds = len(s["final_cd_late_per_seed"])
@@ -249,7 +261,7 @@ def main_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     text = ""
     if ref:
         text += (
-            f"Reference ({ref.get('source', 'static sweep')}): Cd0 "
+            f"Reference ({_study_source(ref.get('source'))}): Cd0 "
             f"{_cell(ref.get('cd0'))}, Cd* {_cell(ref.get('cd_star'))}; 95 % of the "
             f"best reduction is Cd ≤ {_cell(ref.get('target_cd_95'))}.\n\n"
         )
@@ -726,7 +738,8 @@ def block(
     """The study's framed block; ``machine_text`` the machine that ran it (as the
     run recorded it; None: this one)."""
     flags = " --small" if small else ""
-    body = study.tables(folder, parts)
+    # the tables may name their inputs' folders: relative to the study's DIR
+    body = study.tables(folder, parts).replace(str(run_dir), "DIR")
     return (
         f"<!-- reproduce: {study.name} -->\n"
         f"*{study.what}.* Regenerate alone: `python -m experiments.reproduce --only "
