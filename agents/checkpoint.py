@@ -130,11 +130,16 @@ def restore(directory: str | os.PathLike, template: Any) -> Any:
     ``template`` is any pytree of the saved structure (e.g. a freshly initialised
     state); only its structure, dtypes and key implementations are used. Leaves come
     back as JAX arrays with the template's dtypes, bit-identical to what was saved.
+    A template leaf spread over the devices of several processes (``jax.distributed``:
+    every process reads the whole file) comes back spread the same way, each process
+    placing its own slices.
     """
     path = Path(directory) / FILENAME
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    encoded = _encode(template)
+    encoded = _encode(
+        jax.tree.map(lambda x: np.empty(0) if _spans_processes(x) else x, template)
+    )
     try:
         raw = serialization.from_bytes(encoded, path.read_bytes())
     except (ValueError, KeyError) as err:
@@ -143,6 +148,8 @@ def restore(directory: str | os.PathLike, template: Any) -> Any:
         ) from err
 
     def decode(saved, like):
+        if _spans_processes(like):
+            return _global_leaf(np.asarray(saved), like)
         if _is_typed_key(like):
             return jax.random.wrap_key_data(
                 jnp.asarray(saved), impl=jax.random.key_impl(like)
@@ -159,6 +166,26 @@ def restore(directory: str | os.PathLike, template: Any) -> Any:
         return jnp.asarray(saved)
 
     return jax.tree.map(decode, raw, template)
+
+
+def _spans_processes(x: Any) -> bool:
+    return isinstance(x, jax.Array) and not x.is_fully_addressable
+
+
+def _global_leaf(saved: np.ndarray, like: jax.Array) -> jax.Array:
+    """The saved whole value as an array placed like ``like`` (which spans several
+    processes): this process fills the slices on its own devices."""
+    typed = _is_typed_key(like)  # saved as its key data: trailing key dimensions
+    shape = saved.shape[: like.ndim] if typed else saved.shape
+    if shape != like.shape or (not typed and saved.dtype != like.dtype):
+        raise ValueError(
+            f"checkpoint leaf {saved.shape}/{saved.dtype} does not match the "
+            f"template's {like.shape}/{like.dtype}"
+        )
+    out = jax.make_array_from_callback(saved.shape, like.sharding, lambda i: saved[i])
+    if typed:
+        return jax.random.wrap_key_data(out, impl=jax.random.key_impl(like))
+    return out
 
 
 def read_metadata(directory: str | os.PathLike) -> dict:

@@ -29,7 +29,11 @@ The rules (issue "one run protocol"):
   says ``done > 0`` but a file the resume needs is missing or unreadable, stops with one
   line naming the file: never a silent restart;
 * every check that can be made before computing is made before computing
-  (:func:`check_output_file`, :func:`check_memory`, the cache folder).
+  (:func:`check_output_file`, :func:`check_memory`, the cache folder);
+* a run of several processes (``jax.distributed``) has one folder, written by the
+  first process alone (:func:`writes_here`): every process makes every check, then
+  waits for the others (:func:`all_checked`) before the first one writes, so no
+  process finds the folder another has just begun.
 
 Errors are :class:`RunError`, a ``ValueError`` whose message is one line; an entry
 point prints it as ``prog: error: ...`` and exits 2 (``experiments.cli.fail``, or
@@ -161,9 +165,30 @@ def check_output_file(path, flag: str) -> pathlib.Path | None:
 
 
 def write_output_json(path, data) -> None:
-    """``--json PATH``: the results, written atomically."""
-    if path is not None:
+    """``--json PATH``: the results, written atomically (by the first process)."""
+    if path is not None and writes_here():
         atomic_write_text(pathlib.Path(path), json.dumps(json_value(data), indent=2))
+
+
+def writes_here() -> bool:
+    """Whether this process writes run folders: the only one, or the first of a run
+    of several (``jax.distributed``; every process computes, one writes)."""
+    import sys
+
+    jax = sys.modules.get("jax")  # a command that never imported jax is alone
+    return jax is None or jax.process_index() == 0
+
+
+def all_checked(name: str) -> None:
+    """With several processes, a barrier (``name`` the same in each): every one has
+    made its checks before any writes. A no-op in a process alone."""
+    import sys
+
+    jax = sys.modules.get("jax")
+    if jax is not None and jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 def total_memory() -> int:
@@ -315,7 +340,11 @@ class Run:
 
     # -- writing ----------------------------------------------------------------
     def write(self) -> None:
+        """The manifest, atomically; by the first process only (:func:`writes_here`),
+        the others keep theirs in memory."""
         self.manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        if not writes_here():
+            return
         atomic_write_text(
             self.path / MANIFEST, json.dumps(json_value(self.manifest), indent=2)
         )
@@ -420,7 +449,10 @@ def new_manifest(
 def create(path, command: str, **fields) -> Run:
     """A new run folder with its manifest written first (status ``running``);
     ``fields`` are :func:`new_manifest`'s (``settings``, ``argv``, ``options``,
-    ``total``, ``unit``, ``extra``)."""
+    ``total``, ``unit``, ``extra``). With several processes only the first checks
+    and makes the folder (the others checked it before :func:`all_checked`)."""
+    if not writes_here():
+        return Run(pathlib.Path(path), new_manifest(command, **fields), resumed=False)
     path = check_new(path, command)
     manifest = new_manifest(command, **fields)
     path.mkdir(parents=True, exist_ok=True)

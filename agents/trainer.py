@@ -41,7 +41,10 @@ Two environment adapters (``TrainConfig.auto_reset``): gymnax environments reset
 themselves when an episode ends and report the true successor in
 ``info["final_observation"]``; the flow environments do not, so ``begin`` resets them
 and the successor is the returned observation. The seed axis is a ``vmap`` axis; with
-several devices it is sharded over a mesh with one ``seed`` axis (``jax.sharding``).
+several devices it is sharded over a mesh with one ``seed`` axis (``jax.sharding``),
+those of several processes too (after ``jax.distributed.initialize()``: the carry is
+then one global array per leaf, each process holding its own seeds; :func:`host`
+gathers what the host reads, and every process must call it together).
 """
 
 from __future__ import annotations
@@ -202,7 +205,13 @@ def seed_mesh(n_seeds: int, devices=None) -> Mesh | None:
 
 def shard_seeds(tree: Any, axes: Any, mesh: Mesh | None) -> Any:
     """Place ``tree`` on ``mesh``: leaves with axis 0 split over ``seed``, the shared
-    counters (axis ``None``) replicated. A no-op without a mesh."""
+    counters (axis ``None``) replicated. A no-op without a mesh.
+
+    With several processes (``jax.distributed``) the mesh spans devices this process
+    cannot address: ``tree`` then holds the whole value in every process (computed
+    alike in each, from the same keys), and each process places its own slices of it
+    into one global array (:func:`global_array`).
+    """
     if mesh is None:
         return tree
     split = NamedSharding(mesh, PartitionSpec("seed"))
@@ -210,9 +219,22 @@ def shard_seeds(tree: Any, axes: Any, mesh: Mesh | None) -> Any:
 
     def place(axis, subtree):
         sharding = whole if axis is None else split
-        return jax.tree.map(lambda x: jax.device_put(x, sharding), subtree)
+        if sharding.is_fully_addressable:
+            return jax.tree.map(lambda x: jax.device_put(x, sharding), subtree)
+        return jax.tree.map(lambda x: global_array(x, sharding), subtree)
 
     return jax.tree.map(place, axes, tree, is_leaf=lambda x: x is None)
+
+
+def global_array(x, sharding) -> jax.Array:
+    """``x`` (the whole value, alike in every process) as one array placed by
+    ``sharding`` over the devices of every process: each process fills its own
+    devices' slices (``jax.make_array_from_callback``). Typed keys keep their kind."""
+    if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+        data = global_array(jax.random.key_data(x), sharding)
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+    value = np.asarray(x)
+    return jax.make_array_from_callback(value.shape, sharding, lambda i: value[i])
 
 
 class Trainer(NamedTuple):
@@ -442,6 +464,11 @@ def make_trainer(
             )
         return shard_seeds(init(keys), axes, mesh)
 
+    def evaluate_begin_sharded(keys):
+        # Fresh episodes per seed, beside the sharded agent (each process computes
+        # them all, from the same keys, and keeps its own seeds).
+        return shard_seeds(evaluate_begin(keys), 0, mesh)
+
     return Trainer(
         env=env,
         env_params=env_params,
@@ -454,7 +481,7 @@ def make_trainer(
         act=act,
         store=store,
         update=update,
-        evaluate_begin=evaluate_begin,
+        evaluate_begin=evaluate_begin_sharded,
         evaluate=evaluate,
         to_env=to_env,
     )
@@ -488,6 +515,27 @@ def host(x):
 
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
+
+
+def host_tree(tree: Any) -> Any:
+    """:func:`host` of every leaf of ``tree``; the arrays spread over several
+    processes are gathered by one program for the whole tree (one compile and one
+    exchange, not one per leaf). Every process must call it together."""
+    leaves, treedef = jax.tree.flatten(tree)
+    spread = [  # on a mesh: one program replicates them all (the rest: host)
+        i
+        for i, x in enumerate(leaves)
+        if isinstance(x, jax.Array)
+        and not x.is_fully_addressable
+        and isinstance(x.sharding, NamedSharding)
+    ]
+    if spread:
+        parts = [leaves[i] for i in spread]
+        whole = [NamedSharding(x.sharding.mesh, PartitionSpec()) for x in parts]
+        gathered = jax.jit(lambda xs: xs, out_shardings=whole)(parts)
+        for i, x in zip(spread, gathered, strict=True):
+            leaves[i] = x
+    return jax.tree.unflatten(treedef, [host(x) for x in leaves])
 
 
 def _concat_chunks(chunks, horizon):
@@ -560,10 +608,10 @@ def run_episode(
         chunks.append((transitions, logs))
         if on_chunk is not None:  # the chunk's real steps, without the padding
             valid = min(length, cfg.horizon - start)
-            on_chunk(j, jax.tree.map(lambda x, v=valid: host(x)[:, :v], logs))
+            on_chunk(j, jax.tree.map(lambda x, v=valid: x[:, :v], host_tree(logs)))
     transitions, logs = _concat_chunks(chunks, cfg.horizon)
-    logs = jax.tree.map(host, logs)
-    logs["action"] = host(transitions.action)
+    logs, action = host_tree((logs, transitions.action))
+    logs["action"] = action
     if not cfg.auto_reset and (logs["ended"][:, :-1].any()):
         raise RuntimeError(
             "the environment ended an episode before the horizon of "
@@ -610,8 +658,8 @@ def evaluate(
         if on_chunk is not None:
             on_chunk(j, None)
     logs = jax.tree.map(
-        lambda *xs: np.concatenate([host(x) for x in xs], axis=2)[:, :, : cfg.horizon],
-        *chunks,
+        lambda *xs: np.concatenate(xs, axis=2)[:, :, : cfg.horizon],
+        *host_tree(chunks),
     )
     for i in range(cfg.eval_episodes):  # a failed evaluation is an error too
         _check_failure(
@@ -737,7 +785,7 @@ def train_loop(
             if jax.process_count() == 1:
                 checkpoint.save(run_dir, state, metadata=meta)
             else:  # every process gathers; the first one writes
-                gathered = jax.tree.map(host, state)
+                gathered = host_tree(state)
                 if jax.process_index() == 0:
                     checkpoint.save(run_dir, gathered, metadata=meta)
     return state

@@ -233,6 +233,127 @@ def _add_no_progress(g, text: str = "no progress bars (logs, CI)") -> None:
     g.add_argument("--no-progress", action="store_true", help=text)
 
 
+# -- several processes (jax.distributed) ----------------------------------------------
+
+#: The options of :func:`add_distributed_arguments`: free beside ``--resume`` in every
+#: command (they say how the run is executed, not what it computes), and each
+#: process keeps its own (``--process-id`` differs between them).
+DISTRIBUTED_OPTIONS = ("distributed", "coordinator", "num_processes", "process_id")
+
+
+def coordinator(text: str) -> str:
+    """``HOST:PORT`` of the first process's coordination service (port 1..65535)."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host.strip() or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(
+            f"expected HOST:PORT (e.g. 127.0.0.1:8476), got {text!r}"
+        )
+    return text
+
+
+def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
+    """``--distributed`` (a scheduler jax detects, SLURM) or ``--coordinator
+    HOST:PORT --num-processes N --process-id I`` (``jax.distributed.initialize``'s
+    own arguments): the seeds spread over the devices of several processes.
+    :func:`prepare` starts the processes' link (:func:`start_distributed`)."""
+    g = p.add_argument_group(
+        "several processes (jax.distributed: the seeds spread over every process's "
+        "devices; the first process writes the run folder)"
+    )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="jax.distributed.initialize() with what the scheduler says (SLURM, ...)",
+    )
+    g.add_argument(
+        "--coordinator",
+        type=coordinator,
+        default=None,
+        metavar="HOST:PORT",
+        help="the coordination service, on the host of process 0 (with "
+        "--num-processes and --process-id)",
+    )
+    g.add_argument(
+        "--num-processes",
+        type=positive_int,
+        default=None,
+        metavar="N",
+        help="how many processes run the job",
+    )
+    g.add_argument(
+        "--process-id",
+        type=nonnegative_int,
+        default=None,
+        metavar="I",
+        help="this process's index, 0 .. N-1 (0 writes the run folder)",
+    )
+
+
+def distributed_arguments(args) -> dict | None:
+    """``jax.distributed.initialize``'s keyword arguments that ``args`` ask for
+    (``{}``: detected from the scheduler), or None for one process; a partial set is
+    one :class:`SettingsError` line."""
+    given = {
+        "--coordinator": getattr(args, "coordinator", None),
+        "--num-processes": getattr(args, "num_processes", None),
+        "--process-id": getattr(args, "process_id", None),
+    }
+    missing = [flag for flag, value in given.items() if value is None]
+    if len(missing) == len(given):
+        return {} if getattr(args, "distributed", False) else None
+    if missing:
+        typed = [flag for flag in given if flag not in missing]
+        raise SettingsError(
+            f"{', '.join(typed)} without {', '.join(missing)}: give --coordinator "
+            "HOST:PORT --num-processes N --process-id I together (or --distributed "
+            "alone where the scheduler says them)"
+        )
+    n, i = given["--num-processes"], given["--process-id"]
+    if i >= n:
+        raise SettingsError(
+            f"--process-id {i} with --num-processes {n}: the id must be 0 .. {n - 1}"
+        )
+    return {
+        "coordinator_address": given["--coordinator"],
+        "num_processes": n,
+        "process_id": i,
+    }
+
+
+def start_distributed(args) -> bool:
+    """Join the job's other processes (``jax.distributed.initialize``) when ``args``
+    ask for it (:func:`add_distributed_arguments`, or ``$JAX_COORDINATOR_ADDRESS``
+    set); before anything touches jax's devices. Returns whether it did.
+
+    Collectives between CPU processes go through gloo; the setting is the entry
+    point's (it is made here, where every command starts its processes).
+    """
+    import os
+
+    if not hasattr(args, "distributed"):  # a command without these options
+        return False
+    kwargs = distributed_arguments(args)
+    if kwargs is None and os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        kwargs = {}
+    if kwargs is None:
+        return False
+    import jax
+
+    if jax.distributed.is_initialized():  # a second main() in the same process
+        return True
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(**kwargs)
+    except (RuntimeError, ValueError) as err:
+        shown = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
+        line = str(err).strip().splitlines()
+        raise runs.RunError(
+            f"jax.distributed.initialize({shown}) failed: "
+            f"{line[0] if line else type(err).__name__}"
+        ) from None
+    return True
+
+
 def add_point_window_arguments(g) -> None:
     """``--t-start``, ``--t-settle``, ``--t-average`` (80, 5, 10 D/U) of a study whose
     every point starts from the developed wake (``static_sweep``, ``grid_study``)."""
@@ -529,7 +650,9 @@ class Prepared:
         extra: dict | None = None,
     ) -> runs.Run:
         """Write the manifest (new) or take the stored run over (resume); the last
-        step before computing."""
+        step before computing. With several processes every one has made its checks
+        before the first one writes (``runs.all_checked``), and only it writes."""
+        runs.all_checked(f"{self.command} {self.path}")
         if self.resumed:
             if extra:
                 self.run.manifest.update(runs._json_value(extra))
@@ -580,11 +703,15 @@ def prepare(
     ``build(args) -> settings`` validates the options into the command's settings
     (raising :class:`SettingsError`); on ``--resume`` it is given the stored options
     and its result must equal the stored settings. ``free`` names options that may
-    differ on resume (beside the protocol's own). Output files named by ``outputs``
-    are checked here.
+    differ on resume (beside the protocol's own and :data:`DISTRIBUTED_OPTIONS`).
+    Output files named by ``outputs`` are checked here. A command with
+    :func:`add_distributed_arguments` joins its other processes first
+    (:func:`start_distributed`); every process makes every check, and only the first
+    writes (:meth:`Prepared.start`).
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    start_distributed(args)  # before anything touches jax's devices
     typed = runs.typed_options(parser, argv)
     resume = getattr(args, "resume", None)
     run_dir = getattr(args, "run_dir", None)
@@ -597,7 +724,9 @@ def prepare(
     stored = None
     if resume is not None:
         stored = runs.open_resume(resume, command)
-        args = runs.check_resume_options(parser, stored, args, typed, free=free)
+        args = runs.check_resume_options(
+            parser, stored, args, typed, free=(*free, *DISTRIBUTED_OPTIONS)
+        )
     settings = build(args) if build is not None else None
     if stored is not None:
         runs.check_settings_match(stored, _settings_dict(settings))

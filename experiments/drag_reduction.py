@@ -22,26 +22,29 @@ per-episode number is a mean over the late window ``t >= t_start + t_settle``
 (``--t-settle``, 5 D/U); an episode that ends before it is refused.
 
 All seeds train as one vmapped program (sharded over the devices when there are
-several); the run folder (one run protocol, ``experiments.runs``) holds the manifest
-config.json, metrics.csv, traces/, the checkpoint of every episode, summary.json and
-the figures. A killed run continues bit for bit with ``--resume RUN_DIR`` (options
-typed beside it must equal the stored ones; a finished run has its summary and
-figures rewritten, nothing computed). ``--eval-every K`` evaluates the deterministic
-policy after every K-th episode and the last, with its late-window Cd, Cl, eps1,
-eps2 in metrics.csv (``eval_*``) and summary.json.
+several, and over several processes with ``--coordinator HOST:PORT --num-processes N
+--process-id I``, or ``--distributed`` under a scheduler jax knows, SLURM; the first
+process writes the run folder); the run folder (one run protocol,
+``experiments.runs``) holds the manifest config.json, metrics.csv, traces/, the
+checkpoint of every episode, summary.json and the figures. A killed run continues
+bit for bit with ``--resume RUN_DIR`` (options typed beside it must equal the stored
+ones; a finished run has its summary and figures rewritten, nothing computed).
+``--eval-every K`` evaluates the deterministic policy after every K-th episode and
+the last, with its late-window Cd, Cl, eps1, eps2 in metrics.csv (``eval_*``) and
+summary.json.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 from experiments import cli, runs
 from experiments.flow_settings import FILTER_STARTS
 
 COMMAND = "experiments.drag_reduction"
-#: Options that may differ on ``--resume`` (how the run is executed, not what).
+#: Options that may differ on ``--resume`` (how the run is executed, not what); the
+#: processes' options (``cli.DISTRIBUTED_OPTIONS``) are free in every command.
 FREE = ("distributed", "stop_after")
 
 
@@ -149,13 +152,9 @@ def add_common_arguments(
         "none: two static runs measure Cd0 and the corner point)",
     )
     g.add_argument(
-        "--distributed",
-        action="store_true",
-        help="jax.distributed.initialize() first (multi-host runs)",
-    )
-    g.add_argument(
         "--stop-after", type=cli.positive_int, default=None, help=argparse.SUPPRESS
     )
+    cli.add_distributed_arguments(p)
     cli.add_run_arguments(p, run_dir_default="runs/<reward>-<preset>-<time>")
     return p
 
@@ -219,11 +218,20 @@ def common_settings(args) -> dict:
 
 def check_before_computing(settings, args) -> None:
     """What can refuse the run before anything is computed, beyond the settings'
-    own checks: the memory it needs, the ``--reference`` sweep's summary."""
-    from experiments.flow_control import find_reference
+    own checks: the memory it needs, the ``--reference`` sweep's summary, seeds that
+    do not split evenly over the devices (of every process)."""
+    import jax
+
+    from experiments.flow_control import SettingsError, find_reference
 
     settings.check_memory()
     find_reference(settings, args.reference)
+    devices = jax.device_count()
+    if devices > 1 and settings.seeds % devices:
+        raise SettingsError(
+            f"--seeds {settings.seeds} cannot be split evenly over the {devices} "
+            f"devices ({jax.process_count()} processes); give a multiple of {devices}"
+        )
 
 
 def settings_from_args(args):
@@ -270,10 +278,6 @@ def main(
         check_cache_dir()
         if prep.resumed:
             flow_control.check_stored(prep.run, settings)
-        if args.distributed or os.environ.get("JAX_COORDINATOR_ADDRESS"):
-            import jax
-
-            jax.distributed.initialize()
         run = prep.start(
             total=settings.episodes,
             unit="episodes",
@@ -287,6 +291,8 @@ def main(
             stop_after=args.stop_after,
         )
         runs.write_output_json(args.json, results)
+    if not runs.writes_here():  # several processes: the first one reports
+        return 0
     (describe or print_summary)(results)
     if results["episodes_done"] < settings.episodes:
         print(

@@ -259,12 +259,15 @@ def run(
     ``reference.source`` and lists the layout's notes (``warnings``: the
     BandOverlapWarning's) and every figure (``figures``).
     """
+    import jax
+
     from jaxflow.wake import check_cache_dir
 
     settings = require(settings, Settings, "run(): settings")
     if stop_after is not None:
         validate.integer("stop_after", stop_after, minimum=1, error=SettingsError)
     validate.boolean("resume", resume, error=SettingsError)
+    progress = progress and jax.process_index() == 0  # one bar for several processes
     command = command or settings.command
     raw = None
     if isinstance(run_dir, runs.Run):
@@ -285,9 +288,12 @@ def run(
                 reference = the_run.options.get("reference")
             ref = resolve_reference(settings, reference)
             raw = check_stored(the_run, settings)
+            runs.all_checked(f"{command} {path}")  # before the first process writes
             runs.mark_resumed(the_run)
         else:
             ref = resolve_reference(settings, reference)
+            runs.check_new(path, command)
+            runs.all_checked(f"{command} {path}")
             the_run = runs.create(
                 path,
                 command,
@@ -317,7 +323,7 @@ def _train(settings, run, raw, ref, reference, progress, stop_after, cache) -> d
     import jax
 
     from agents import checkpoint
-    from agents.trainer import host, train_loop
+    from agents.trainer import host_tree, train_loop
 
     first = jax.process_index() == 0
     exp = Experiment(settings, progress=progress, cache=cache)
@@ -353,7 +359,7 @@ def _train(settings, run, raw, ref, reference, progress, stop_after, cache) -> d
         snapshot = None  # gathered on every process (a collective when multi-host)
         if result.episode in SNAPSHOT_EPISODES:
             snapshot = exp.flow_state(state["carry"])
-        saved = state if jax.process_count() == 1 else jax.tree.map(host, state)
+        saved = state if jax.process_count() == 1 else host_tree(state)
         if first:  # multi-host: the first process writes
             write_trace(
                 run.path / "traces",

@@ -125,11 +125,11 @@ class Experiment:
         """Seed ``seed``'s flow state at the end of the last episode."""
         import jax
 
-        from agents.trainer import host
+        from agents.trainer import host_tree
 
         env_state = carry.env_state
         env_state = getattr(env_state, "env", env_state)  # under the Kalman wrapper
-        return jax.tree.map(lambda x: host(x)[seed], env_state.flow)
+        return jax.tree.map(lambda x: x[seed], host_tree(env_state.flow))
 
 
 def action_times(task) -> np.ndarray:

@@ -151,10 +151,9 @@ def main(argv=None) -> int:
                     sub = runs.open_resume(folder, flow_control.DRAG_COMMAND)
                     runs.check_settings_match(sub, cases[c].to_dict())
                     flow_control.check_stored(sub, cases[c])
-        if args.distributed:
-            import jax
-
-            jax.distributed.initialize()
+        # known before any process writes (a case folder another process has just
+        # begun must not read as one to resume)
+        resumes = {c: (folder / runs.MANIFEST).is_file() for c, folder in subs.items()}
         progress = not args.no_progress
         run = prep.start(
             total=len(CASE_ORDER),
@@ -171,21 +170,20 @@ def main(argv=None) -> int:
             ]
             for k, case in enumerate(CASE_ORDER):
                 folder = subs[case]
-                resume = (folder / runs.MANIFEST).is_file()
+                resume = resumes[case]
                 print(
                     f"case {case}: {'resuming' if resume else 'starting'} {folder}",
                     flush=True,
                 )
-                flow_control.run(
+                done = flow_control.run(
                     cases[case],
                     folder,
                     resume=resume,
                     progress=progress,
                     reference=ref if ref is not None else False,
                     stop_after=args.stop_after,
-                )
-                state = runs.read_json(folder / runs.MANIFEST)["state"]
-                if state.get("status") != "finished":  # stopped early (stop_after)
+                )["episodes_done"]
+                if done < cases[case].episodes:  # stopped early (stop_after)
                     print(
                         f"stopped in case {case}; continue with: {parser.prog} "
                         f"--resume {prep.path}"
@@ -197,18 +195,22 @@ def main(argv=None) -> int:
             result = report(run, args, cases, ref)
             run.finish()
         runs.write_output_json(args.json, result)
-    print_table(result)
+    if runs.writes_here():  # several processes: the first one reports
+        print_table(result)
     return 0
 
 
-def report(run: runs.Run, args, cases: dict, ref) -> dict:
-    """The ablation's table (``ablation.json``) and figure (``ablation.png``)."""
+def report(run: runs.Run, args, cases: dict, ref) -> dict | None:
+    """The ablation's table (``ablation.json``) and figure (``ablation.png``); None
+    in a process other than the first of several (it writes nothing)."""
     from experiments.flow_control_plots import compare_runs
     from experiments.flow_records import _atomic_text
 
     target = None
     if ref is not None:
         target = ref["cd0"] - 0.95 * (ref["cd0"] - ref["best"]["cd"])
+    if not runs.writes_here():  # several processes: the first one reads and writes
+        return None
     rows = table(run.path, target)
     s = cases["I"]
     fig = compare_runs(

@@ -27,6 +27,7 @@ from agents.runfolder import (
     _show,  # noqa: F401
     _suppress_defaults,  # noqa: F401
     _writable_parent,  # noqa: F401
+    all_checked,
     atomic_write_text,
     check_new,
     check_output_file,
@@ -46,6 +47,7 @@ from agents.runfolder import (
     total_memory,
     typed_options,
     write_output_json,
+    writes_here,
 )
 
 __all__ = [
@@ -56,6 +58,7 @@ __all__ = [
     "HelpFormatter",
     "Run",
     "RunError",
+    "all_checked",
     "atomic_write_text",
     "check_memory",
     "check_new",
@@ -76,6 +79,7 @@ __all__ = [
     "total_memory",
     "typed_options",
     "write_output_json",
+    "writes_here",
 ]
 
 
