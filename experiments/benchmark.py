@@ -6,6 +6,7 @@
     python -m experiments.benchmark td3 --json td3.json
     python -m experiments.benchmark train --json train.json
     python -m experiments.benchmark tank --json tank.json
+    python -m experiments.benchmark peers --json peers.json
 
 Each subcommand prints its numbers and targets (and writes ``--json``); none writes a
 run folder. ``solver``, ``env`` and ``train`` build a flow and take the flow options
@@ -464,6 +465,17 @@ def build_parser():
         "--steps", type=cli.positive_int, default=500, help="calls timed per measure"
     )
     add_output_arguments(tk)
+    from experiments import bench_peers
+
+    pe = _subparser(
+        sub,
+        "peers",
+        "our step beside jax-cfd's and PhiFlow's",
+        "Our three-body step and each peer's standard incompressible step (the "
+        "peers extra) on the same grid, one subprocess per peer, one after "
+        "another; a peer not installed is skipped (experiments.bench_peers).",
+    )
+    bench_peers.add_arguments(pe)
     return p
 
 
@@ -489,6 +501,10 @@ def main(argv=None):
         elif args.what == "train":
             train_settings(args)
             result = bench_train(args)
+        elif args.what == "peers":
+            from experiments import bench_peers
+
+            result = bench_peers.run(args)
         elif args.what == "tank":
             from experiments import bench_tank
 
