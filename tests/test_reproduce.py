@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pathlib
 
 import pytest
 
@@ -117,3 +118,18 @@ def test_every_study_has_parts_at_both_sizes(tmp_path):
         for small in (False, True):
             parts = study.parts(small, tmp_path / study.name)
             assert parts and all(p.module.startswith("experiments.") for p in parts)
+
+
+def test_results_md_blocks_are_what_the_committed_folder_generates(capsys):
+    """RESULTS.md's blocks are never edited by hand: regenerating them from the
+    committed ``results/reproduce`` (read only) gives the same text, block by block."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    folder = root / "results" / "reproduce"
+    if not (folder / runs.MANIFEST).is_file():
+        pytest.skip("no committed reproduce folder")
+    assert reproduce.main(["--tables-from", str(folder)]) == 0
+    fresh = reproduce.read_blocks(capsys.readouterr().out)
+    committed = reproduce.read_blocks((root / "RESULTS.md").read_text())
+    assert fresh, "the committed folder names no finished study"
+    for name, text in fresh.items():
+        assert committed.get(name) == text, f"RESULTS.md block {name} differs"
