@@ -647,12 +647,6 @@ STUDIES: dict[str, Study] = {
             main_tables,
         ),
         Study("power-paper", "power gain, preset paper", power_parts, power_tables),
-        Study(
-            "ablation",
-            "cases I, II, III under sensor noise",
-            ablation_parts,
-            ablation_tables,
-        ),
         Study("pendulum", "TD3 on gymnax Pendulum-v1", pendulum_parts, pendulum_tables),
         Study(
             "tank-emulator",
@@ -671,6 +665,12 @@ STUDIES: dict[str, Study] = {
             "TD3's actor trained by truncated BPTT through the flow, against TD3",
             gradient_policy_parts,
             gradient_policy_tables,
+        ),
+        Study(
+            "ablation",
+            "cases I, II, III under sensor noise",
+            ablation_parts,
+            ablation_tables,
         ),
     )
 }

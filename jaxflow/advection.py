@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import jax.numpy as jnp
 
 from jaxflow.operators import pad_u, pad_v
@@ -60,16 +61,29 @@ def upwind_flux(vel, m2, m1, p1, p2, kappa=0.5, limit=True):
     return vel * bounded_face_value(w, c, d, kappa, limit)
 
 
-def quick(u, v, h, kappa=0.5, limit=True):
+def padded(u, v):
+    """``(pad_u(u), pad_v(v))``, built once and kept whole.
+
+    The barrier keeps XLA from fusing each pad into every stencil that reads it: left
+    to itself it materialises several shifted copies of each field per call, which
+    cost a third of the advection's time and as much again in the diffusion
+    (BENCHMARKS.md, the step's breakdown). The values are the same either way.
+    Shapes ``(nx + 3, ny + 2)`` and ``(nx + 4, ny + 3)``.
+    """
+    return jax.lax.optimization_barrier((pad_u(u), pad_v(v)))
+
+
+def quick(u, v, h, kappa=0.5, limit=True, pads=None):
     """Convective tendencies ``(-div(u u), -div(u v))`` at every x-face and y-face.
 
     Rows of the result that lie on the domain boundary are not meaningful (the boundary
     values are set by the boundary conditions) and hold zeros where a wall has no flux.
-    Shapes: ``(nx + 1, ny)`` and ``(nx, ny + 1)``.
+    Shapes: ``(nx + 1, ny)`` and ``(nx, ny + 1)``. ``pads``: :func:`padded` of
+    ``(u, v)`` where the caller has it already (the right-hand side shares it with the
+    diffusion).
     """
     flux = functools.partial(upwind_flux, kappa=kappa, limit=limit)
-    up = pad_u(u)  # (nx+3, ny+2)
-    vp = pad_v(v)  # (nx+4, ny+3)
+    up, vp = padded(u, v) if pads is None else pads
     nx = v.shape[0]
 
     # x-momentum. Flux in x at the cell centres (between faces i and i+1), i = 0..nx-1.

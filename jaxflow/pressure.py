@@ -21,25 +21,48 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from jaxflow.operators import divergence, subtract_gradient
 
 
-def _reorder(x, axis):
-    # Makhoul's permutation (even n): even samples ascending, then odd ones descending.
-    n = x.shape[axis]
-    ev = lax.slice_in_dim(x, 0, n, 2, axis)
-    od = jnp.flip(lax.slice_in_dim(x, 1, n, 2, axis), axis)
-    return jnp.concatenate([ev, od], axis=axis)
+def reorder(x):
+    """Makhoul's permutation on both axes (even sizes): even samples ascending, then
+    odd ones descending, along each axis.
+
+    Written as one block of the four (even, odd) x (even, odd) strided quarters, so
+    XLA builds it in one pass over memory (the same permutation taken axis by axis
+    costs four kernels; ``python -m experiments.benchmark breakdown``).
+    """
+    ee = x[0::2, 0::2]
+    eo = x[0::2, 1::2][:, ::-1]
+    oe = x[1::2, 0::2][::-1]
+    oo = x[1::2, 1::2][::-1, ::-1]
+    return jnp.concatenate(
+        [jnp.concatenate([ee, eo], 1), jnp.concatenate([oe, oo], 1)], 0
+    )
 
 
-def _unorder(v, axis):
-    # Inverse permutation: interleave the first half with the reversed second half.
-    n = v.shape[axis]
-    ev = lax.slice_in_dim(v, 0, n // 2, 1, axis)
-    od = jnp.flip(lax.slice_in_dim(v, n // 2, n, 1, axis), axis)
-    return jnp.stack([ev, od], axis=axis + 1).reshape(v.shape)
+def unorder(y):
+    """The inverse of :func:`reorder`: interleave each axis's first half with its
+    reversed second half."""
+    n1, n2 = y.shape
+    m1, m2 = n1 // 2, n2 // 2
+    a = y[:m1, :m2]  # even rows, even columns
+    b = y[:m1, m2:][:, ::-1]  # even rows, odd columns
+    c = y[m1:, :m2][::-1]
+    d = y[m1:, m2:][::-1, ::-1]
+    even = jnp.stack([a, b], -1).reshape(m1, n2)
+    odd = jnp.stack([c, d], -1).reshape(m1, n2)
+    return jnp.stack([even, odd], 1).reshape(n1, n2)
+
+
+def spectral_map(coeffs, a):
+    """ "DCT, divide by the eigenvalue, inverse DCT" on the half-spectrum ``a`` of the
+    reordered right-hand side (Makhoul 1980; the module docstring)."""
+    big_a, big_b, big_c, big_d, g = coeffs
+    # V[-k1, k2]: row 0 stays, the others reversed (the same as rolling the flip).
+    b = jnp.concatenate([a[:1], a[1:][::-1]], 0)
+    return g * (jnp.real(big_a * a + big_b * b) - 1j * jnp.real(big_c * a + big_d * b))
 
 
 def _neumann_coefficients(n1, n2, h, dtype):
@@ -88,14 +111,8 @@ def make_neumann_solver(nx: int, ny: int, h: float, dtype=jnp.float32):
     coeffs = _neumann_coefficients(nx, ny, h, dtype)
 
     def solve(rhs):
-        big_a, big_b, big_c, big_d, g = coeffs
-        a = jnp.fft.rfft2(_reorder(_reorder(rhs, 0), 1))
-        b = jnp.roll(jnp.flip(a, 0), 1, 0)  # V[-k1, k2]
-        spec = g * (
-            jnp.real(big_a * a + big_b * b) - 1j * jnp.real(big_c * a + big_d * b)
-        )
-        phi = jnp.fft.irfft2(spec, s=(nx, ny))
-        return _unorder(_unorder(phi, 0), 1).astype(rhs.dtype)
+        spec = spectral_map(coeffs, jnp.fft.rfft2(reorder(rhs)))
+        return unorder(jnp.fft.irfft2(spec, s=(nx, ny))).astype(rhs.dtype)
 
     return solve
 

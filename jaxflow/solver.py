@@ -38,8 +38,6 @@ from jaxflow.config import FlowConfig
 from jaxflow.operators import (
     laplacian_u,
     laplacian_v,
-    pad_u,
-    pad_v,
     subtract_gradient,
 )
 from jaxflow.pressure import make_neumann_solver, project
@@ -84,16 +82,18 @@ def _fix_boundaries(u, u_in):
 def make_rhs(config: FlowConfig, advection=None):
     """``rhs(u, v) -> (du/dt, dv/dt)`` without the pressure gradient."""
     h, nu, u_in = config.h, config.nu, config.u_in
-    if advection is None:
-        kappa, limit = config.kappa, config.limiter
-
-        def advection(u, v, h):
-            return advection_schemes.quick(u, v, h, kappa, limit)
+    kappa, limit = config.kappa, config.limiter
 
     def rhs(u, v):
-        cu, cv = advection(u, v, h)
-        ru = cu + nu * laplacian_u(pad_u(u), h)
-        rv = cv + nu * laplacian_v(pad_v(v), h)
+        # The ghost-padded fields once per call, shared by the advection and the
+        # diffusion (advection.padded: why they are kept whole).
+        up, vp = advection_schemes.padded(u, v)
+        if advection is None:
+            cu, cv = advection_schemes.quick(u, v, h, kappa, limit, pads=(up, vp))
+        else:
+            cu, cv = advection(u, v, h)
+        ru = cu + nu * laplacian_u(up, h)
+        rv = cv + nu * laplacian_v(vp, h)
         # Inflow fixed; convective exit condition du/dt + U du/dx = 0 on the outflow
         # face.
         ru = ru.at[0].set(0.0).at[-1].set(-u_in * (u[-1] - u[-2]) / h)
@@ -228,7 +228,12 @@ def initial_state(config: FlowConfig, perturbation: float = 0.0) -> FlowState:
         )
     v = jnp.asarray(v, dtype)
     pen = make_penalisation(
-        grid, config.bodies, config.width, config.dt, config.eta, dtype,
+        grid,
+        config.bodies,
+        config.width,
+        config.dt,
+        config.eta,
+        dtype,
         config.immersion,
     )
     solve = make_neumann_solver(grid.nx, grid.ny, config.h, dtype)

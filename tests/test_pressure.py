@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from jaxflow.operators import divergence, laplacian_neumann
-from jaxflow.pressure import make_neumann_solver, project
+from jaxflow.pressure import make_neumann_solver, project, reorder, unorder
 
 
 @pytest.mark.parametrize("shape", [(4, 6), (8, 8), (48, 24), (20, 34)])
@@ -26,6 +26,20 @@ def test_neumann_solve_drops_the_mean_of_an_incompatible_rhs(x64):
     phi = solve(jnp.asarray(rhs))
     residual = laplacian_neumann(phi, 1.0) - rhs
     np.testing.assert_allclose(np.asarray(residual), -rhs.mean(), atol=1e-11)
+
+
+@pytest.mark.parametrize("shape", [(2, 2), (4, 6), (10, 4)])
+def test_makhoul_permutation_and_its_inverse(shape):
+    # Each axis: the even samples ascending, then the odd ones descending (Makhoul
+    # 1980), here written from its definition by index arrays.
+    x = np.arange(shape[0] * shape[1], dtype=np.float32).reshape(shape)
+
+    def order(n):
+        return np.concatenate([np.arange(0, n, 2), np.arange(n - 1, 0, -2)])
+
+    expected = x[order(shape[0])][:, order(shape[1])]
+    np.testing.assert_array_equal(np.asarray(reorder(jnp.asarray(x))), expected)
+    np.testing.assert_array_equal(np.asarray(unorder(jnp.asarray(expected))), x)
 
 
 def test_odd_grid_is_refused():
