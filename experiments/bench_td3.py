@@ -48,13 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--batch", type=cli.positive_int, default=512, help="minibatch size"
     )
-    parser.add_argument(
-        "--hidden",
-        type=cli.positive_int,
-        nargs="+",
-        default=[256, 256],
-        help="hidden layer widths of actor and critics",
-    )
+    cli.add_hidden_argument(parser)
     parser.add_argument(
         "--obs-dim", type=cli.positive_int, default=2, help="observation size"
     )

@@ -2,15 +2,18 @@
 
     python -m experiments.benchmark solver --json solver.json
     python -m experiments.benchmark solver --cells-per-d 32 --immersion bdim
+    python -m experiments.benchmark breakdown --json breakdown.json
     python -m experiments.benchmark env --json env.json
     python -m experiments.benchmark td3 --json td3.json
     python -m experiments.benchmark train --json train.json
     python -m experiments.benchmark tank --json tank.json
     python -m experiments.benchmark peers --json peers.json
+    python -m experiments.benchmark gpu --json gpu.json
 
 Each subcommand prints its numbers and targets (and writes ``--json``); none writes a
-run folder. ``solver``, ``env`` and ``train`` build a flow and take the flow options
-(``--preset``, ``--cells-per-d``, ``--re``, ``--domain``, ``--immersion``, ``--dt``);
+run folder. ``solver``, ``breakdown``, ``env`` and ``train`` build a flow and take the
+flow options (``--preset``, ``--cells-per-d``, ``--re``, ``--domain``, ``--immersion``,
+``--dt``);
 ``python -m experiments.benchmark SUBCOMMAND --help`` lists each one's options.
 """
 
@@ -291,6 +294,34 @@ def train_settings(args):
     return settings
 
 
+def bare_acting_s(settings, repeats: int = 2) -> float:
+    """Seconds of one episode of bare acting for ``settings.seeds`` vmapped seeds: the
+    environment's steps under a constant action (no policy, no noise, no storing, no
+    updates, no records), one jitted program, best of ``repeats`` after a warm-up."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.flow_experiment import Experiment
+
+    exp = Experiment(settings, progress=False)
+    env, params = exp.env, exp.env_params
+    action = jnp.asarray([-1.0, 1.0][: exp.task.action_dim], jnp.float32)
+
+    def episode(key):
+        _, state = env.reset(key, params)
+
+        def body(s, k):
+            _, s, r, *_ = env.step(k, s, action, params)
+            return s, r
+
+        keys = jax.random.split(key, exp.task.n_actions)
+        return jax.lax.scan(body, state, keys)[1]
+
+    run = jax.jit(jax.vmap(episode))
+    keys = jax.random.split(jax.random.key(0), settings.seeds)
+    return best_time(run, keys, repeats=repeats)
+
+
 def bench_train(args) -> dict:
     """The main job's wall time: ``--seeds`` vmapped seeds x ``--episodes`` episodes of
     the paper's drag task, and the per-seed cost of those seeds against one seed over
@@ -327,6 +358,12 @@ def bench_train(args) -> dict:
         f"  {args.seeds} seeds, {args.episodes} episodes: {many_total:.1f} s "
         f"= {many_total / 60:.2f} min (episodes {[round(x, 1) for x in many]})"
     )
+    bare = bare_acting_s(base.replace(seeds=args.seeds))
+    print(
+        f"  bare acting, {args.seeds} seeds, one episode: {bare:.1f} s "
+        f"(x {args.episodes} = {bare * args.episodes:.0f} s)"
+    )
+    over_bare = many_total / (bare * args.episodes)
     k = args.compare_episodes
     ratio = float((np.mean(many[1:k]) / args.seeds) / np.mean(one[1:k]))
     # Ten episodes: the measured ones, and the rest at the mean of episodes 2 and on.
@@ -345,7 +382,12 @@ def bench_train(args) -> dict:
         "per_seed_cost_ratio": ratio,
         "ten_episodes_s": ten,
         "ten_episodes_is": measured,
+        "bare_acting_episode_s": bare,
+        "over_bare_acting": over_bare,
         "targets": {
+            f"{args.seeds} x {args.episodes} episodes <= 1.25 x bare acting": bool(
+                over_bare <= 1.25
+            ),
             f"{args.seeds} seeds x 10 episodes <= 15 min ({measured})": ten <= 900,
             "per-seed cost ratio <= 1.1": ratio <= 1.1,
         },
@@ -354,6 +396,11 @@ def bench_train(args) -> dict:
     print(
         f"  {args.seeds} seeds x 10 episodes ({measured}): {ten:.0f} s "
         f"= {ten / 60:.1f} min"
+    )
+    print(
+        f"  {args.seeds} seeds x {args.episodes} episodes / ({args.episodes} x the "
+        f"bare acting): {over_bare:.3f} (the updates, chunking, records, checkpoints "
+        "and compiles)"
     )
     print(
         f"  per-seed cost of {args.seeds} vmapped seeds / 1 seed (episodes 2-{k}): "
@@ -373,6 +420,16 @@ def _subparser(sub, name: str, help: str, description: str):
     )
 
 
+def _add_timing_arguments(s) -> None:
+    """The rollout length and the timed calls of the step benchmarks."""
+    s.add_argument(
+        "--steps", type=cli.positive_int, default=160, help="solver steps timed"
+    )
+    s.add_argument(
+        "--repeats", type=cli.positive_int, default=5, help="timed calls (best kept)"
+    )
+
+
 def build_parser():
     from experiments.bench_td3 import add_output_arguments
     from jaxflow.envs.cylinders import PRESETS
@@ -388,13 +445,21 @@ def build_parser():
         "projections and with the lagged pressure (only --immersion's if given).",
     )
     cli.add_flow_arguments(s, presets=PRESETS)
-    s.add_argument(
-        "--steps", type=cli.positive_int, default=160, help="solver steps timed"
-    )
-    s.add_argument(
-        "--repeats", type=cli.positive_int, default=5, help="timed calls (best kept)"
-    )
+    _add_timing_arguments(s)
     add_output_arguments(s)
+    b = _subparser(
+        sub,
+        "breakdown",
+        "where the flow step's time goes",
+        "The step's pressure solves, advection, bodies and the rest, each measured "
+        "inside the compiled step by difference (the step again with that part "
+        "replaced by a cheap stand-in), the solve's own pieces and the step's "
+        "kernel count, all against a bare rFFT Poisson solve in the same run "
+        "(experiments.bench_breakdown).",
+    )
+    cli.add_flow_arguments(b, presets=PRESETS)
+    _add_timing_arguments(b)
+    add_output_arguments(b)
     e = _subparser(
         sub,
         "env",
@@ -476,6 +541,17 @@ def build_parser():
         "another; a peer not installed is skipped (experiments.bench_peers).",
     )
     bench_peers.add_arguments(pe)
+    from experiments import bench_gpu
+
+    gp = _subparser(
+        sub,
+        "gpu",
+        "vmapped flows and the main job on a GPU",
+        "ns per cell-step of 1, 8, 64 and 256 vmapped flows and the main job's "
+        "episode time for 5 and 64 seeds, on the first device; where only a CPU "
+        "exists it says so and runs a reduced version (experiments.bench_gpu).",
+    )
+    bench_gpu.add_arguments(gp)
     return p
 
 
@@ -492,15 +568,23 @@ def main(argv=None):
     args = parser.parse_args(argv)
     with cli.errors(_chosen(parser, args.what)):
         runs.check_output_file(args.json, "--json")
-        if args.what in ("solver", "env"):
+        if args.what in ("solver", "breakdown", "env"):
             _flow(args)  # a flow the options cannot build is refused here
         if args.what == "solver":
             result = bench_solver(args)
+        elif args.what == "breakdown":
+            from experiments import bench_breakdown
+
+            result = bench_breakdown.run(args)
         elif args.what == "env":
             result = bench_env(args)
         elif args.what == "train":
             train_settings(args)
             result = bench_train(args)
+        elif args.what == "gpu":
+            from experiments import bench_gpu
+
+            result = bench_gpu.run(args)
         elif args.what == "peers":
             from experiments import bench_peers
 

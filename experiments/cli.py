@@ -159,7 +159,8 @@ def number(low: float, *, low_open: bool, high: float | None = None):
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(
-                f"expected a number, got {text!r}") from None
+                f"expected a number, got {text!r}"
+            ) from None
         ok = math.isfinite(value) and (value > low if low_open else value >= low)
         if high is not None:
             ok = ok and value <= high
@@ -168,7 +169,8 @@ def number(low: float, *, low_open: bool, high: float | None = None):
             if high is not None:
                 rng += f" and <= {high:g}"
             raise argparse.ArgumentTypeError(
-                f"must be a finite number {rng}, got {text}")
+                f"must be a finite number {rng}, got {text}"
+            )
         return value
 
     return parse
@@ -204,6 +206,19 @@ def add_run_arguments(
     _add_json(g)
     if progress:
         _add_no_progress(g)
+
+
+def add_hidden_argument(g) -> None:
+    """``--hidden WIDTH ...``: the hidden widths of TD3's actor and critics (the
+    paper's 256, 256; DESIGN.md), one flag for every command that builds TD3."""
+    g.add_argument(
+        "--hidden",
+        type=positive_int,
+        nargs="+",
+        default=[256, 256],
+        metavar="WIDTH",
+        help="hidden layer widths of actor and critics",
+    )
 
 
 def add_output_arguments(
@@ -403,8 +418,7 @@ def point_window_steps(s, dt: float) -> tuple[int, int]:
     n_average = int(round(s.t_average / dt))
     if n_average < 1:
         raise SettingsError(
-            f"t_average = {s.t_average:g} is shorter than one time step "
-            f"(dt = {dt:g})"
+            f"t_average = {s.t_average:g} is shorter than one time step (dt = {dt:g})"
         )
     return int(round(s.t_settle / dt)), n_average
 

@@ -128,14 +128,7 @@ def add_common_arguments(
         default=512,
         help="batch per update (at most the run's transitions)",
     )
-    g.add_argument(
-        "--hidden",
-        type=cli.positive_int,
-        nargs="+",
-        default=[256, 256],
-        metavar="WIDTH",
-        help="hidden layer widths",
-    )
+    cli.add_hidden_argument(g)
     g.add_argument(
         "--explore-std",
         type=float,

@@ -29,6 +29,9 @@ EXPENSIVE = {
         (benchmark, "bench_solver"),
         (benchmark, "bench_env"),
         (benchmark, "bench_train"),
+        ("experiments.bench_breakdown", "run"),
+        ("experiments.bench_peers", "run"),
+        ("experiments.bench_gpu", "run"),
         (bench_td3, "run"),
         ("experiments.bench_tank", "run"),
     ],
@@ -113,7 +116,8 @@ BAD = [
     ("benchmark", ["td3", "--batch", "10", "--capacity", "5"], "no minibatch"),
     ("benchmark", ["td3", "--hidden", "0"], "--hidden: must be >= 1"),
     ("benchmark", ["tank", "--steps", "0"], "--steps: must be >= 1"),
-    ("benchmark", ["gpu"], "invalid choice"),
+    ("benchmark", ["breakdown", "--steps", "0"], "--steps: must be >= 1"),
+    ("benchmark", ["breakdown", "--cells-per-d", "4"], "do not resolve the bodies"),
     # bench_td3
     ("bench_td3", ["--batch", "1000", "--capacity", "100"], "no minibatch"),
     ("bench_td3", ["--updates", "0"], "--updates: must be >= 1"),
@@ -138,7 +142,19 @@ COMMANDS = [
     ("force_split", []),
     ("lilypad_compare", []),
     ("bench_td3", []),
-    *[("benchmark", [what]) for what in ("solver", "env", "td3", "train", "tank")],
+    *[
+        ("benchmark", [what])
+        for what in (
+            "solver",
+            "breakdown",
+            "env",
+            "td3",
+            "train",
+            "tank",
+            "peers",
+            "gpu",
+        )
+    ],
 ]
 
 
@@ -214,7 +230,7 @@ def test_the_convention_flags(module, sub):
     if "--preset" in flags:
         assert "{" in text.split("--preset", 1)[1].split("\n", 1)[0]
     builds_flow = module in ("momentum_balance", "force_split", "lilypad_compare") or (
-        sub and sub[0] in ("solver", "env", "train")
+        sub and sub[0] in ("solver", "breakdown", "env", "train", "gpu")
     )
     if builds_flow:
         assert {"--cells-per-d", "--re", "--domain", "--immersion", "--dt"} <= flags
