@@ -226,6 +226,38 @@ def shard_seeds(tree: Any, axes: Any, mesh: Mesh | None) -> Any:
     return jax.tree.map(place, axes, tree, is_leaf=lambda x: x is None)
 
 
+def per_shard(fn: Callable, in_axes: Any, out_axes: Any, mesh: Mesh | None):
+    """``fn`` (a seed-vmapped function with these vmap axes) run by each device on its
+    own seeds (``jax.shard_map``), or ``fn`` itself without a mesh.
+
+    Left to jit's automatic partitioning, a vmapped flow step is not split by seed:
+    the partitioner all-gathers every FFT's input and each device transforms every
+    seed's field (12 all-gathers in 4 steps of a tiny grid), so two processes of one
+    seed each ran 2.4x slower than one process holding both (BENCHMARKS.md, "The seed
+    axis across processes"). The seeds never interact, so each device steps its own;
+    the shared counters (axis ``None``) are computed alike on every device.
+    """
+    if mesh is None:
+        return fn
+
+    def specs(axes):
+        return jax.tree.map(
+            lambda a: PartitionSpec() if a is None else PartitionSpec("seed"),
+            axes,
+            is_leaf=lambda a: a is None,
+        )
+
+    return jax.shard_map(
+        fn,
+        mesh=mesh,
+        in_specs=specs(in_axes),
+        out_specs=specs(out_axes),
+        # The shared counters are computed alike on every device, and a padded
+        # chunk's skipped steps return unvarying zeros beside varying steps.
+        check_vma=False,
+    )
+
+
 def global_array(x, sharding) -> jax.Array:
     """``x`` (the whole value, alike in every process) as one array placed by
     ``sharding`` over the devices of every process: each process fills its own
@@ -347,9 +379,7 @@ def make_trainer(
             # environment alone: zeros of the reset's shapes. (A reset may act on
             # the world, e.g. start a rig's run; it must not run at build time.)
             shapes = jax.eval_shape(env.reset, k_env, env_params)
-            obs, env_state = jax.tree.map(
-                lambda s: jnp.zeros(s.shape, s.dtype), shapes
-            )
+            obs, env_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         return Carry(
             agent=td3.init(k_agent),
             buffer=replay.init(td3_config.capacity, obs_dim, act_dim),
@@ -435,26 +465,29 @@ def make_trainer(
     # -- seed-vmapped, jitted programs ----------------------------------------------
     # The carry is donated, so the buffers are updated in place, not copied.
     init = jax.jit(jax.vmap(init_one, out_axes=axes))
+    # Each program that steps the flow runs per shard (per_shard) on a mesh.
     begin = jax.jit(
-        jax.vmap(begin_one, in_axes=(axes,), out_axes=axes), donate_argnums=0
+        per_shard(
+            jax.vmap(begin_one, in_axes=(axes,), out_axes=axes), (axes,), axes, mesh
+        ),
+        donate_argnums=0,
     )
 
     @partial(jax.jit, static_argnames="mode", donate_argnums=0)
     def act(carry, hp, start, mode):
-        fn = jax.vmap(
-            partial(act_one, mode=mode),
-            in_axes=(axes, None, None),
-            out_axes=(axes, 0, 0),
-        )
-        return fn(carry, hp, start)
+        in_axes, out_axes = (axes, None, None), (axes, 0, 0)
+        fn = jax.vmap(partial(act_one, mode=mode), in_axes=in_axes, out_axes=out_axes)
+        return per_shard(fn, in_axes, out_axes, mesh)(carry, hp, start)
 
     store = jax.jit(
         jax.vmap(store_one, in_axes=(axes, 0), out_axes=axes), donate_argnums=0
     )
     update = jax.jit(update_all, donate_argnums=0)
     evaluate_begin = jax.jit(jax.vmap(eval_begin_one))
+    eval_axes = (vmap_axes(), 0, None)
     evaluate = jax.jit(
-        jax.vmap(eval_one, in_axes=(vmap_axes(), 0, None)), donate_argnums=1
+        per_shard(jax.vmap(eval_one, in_axes=eval_axes), eval_axes, 0, mesh),
+        donate_argnums=1,
     )
 
     def init_sharded(keys):

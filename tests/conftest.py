@@ -1,7 +1,43 @@
 """Test configuration: the only place (besides entry points) that touches jax.config."""
 
+import os
+import shutil
+import tempfile
+
 import jax
 import pytest
+
+_CACHE = None
+
+
+def pytest_configure(config):
+    """One compilation cache for the test session, shared with the command-line and
+    notebook subprocesses (they inherit the environment): many tests compile the same
+    tiny-grid programs again (a new environment or trainer is a new closure), and a
+    cached executable computes what a fresh compile does. A new folder per session,
+    removed at its end, so every run starts cold (CI's time is what a fresh machine
+    takes); one set by ``JAX_COMPILATION_CACHE_DIR`` is used and kept instead;
+    ``JAXFLOW_TEST_XLA_CACHE=0`` turns it off."""
+    global _CACHE
+    if os.environ.get("JAXFLOW_TEST_XLA_CACHE") == "0":
+        return
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        _CACHE = tempfile.mkdtemp(prefix="jaxflow-tests-xla-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+    # Cache even quick compiles: the tiny grids compile in well under jax's 1 s floor.
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    jax.config.update(
+        "jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"]
+    )
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
+
+
+def pytest_unconfigure(config):
+    if _CACHE is not None:
+        shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 @pytest.fixture

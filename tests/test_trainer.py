@@ -185,11 +185,25 @@ import json, sys
 import jax, numpy as np
 sys.path.insert(0, {tests!r})
 import test_trainer as t
-trainer = t.make(n_seeds=2)
+import jax.numpy as jnp
+from flows import tiny_three
+from agents.trainer import per_shard, shard_seeds
+from jaxflow.solver import initial_state, make_rollout
+# chunks of 4 steps in a 10-step episode: the last one padded with skipped steps
+trainer = t.make(n_seeds=2, chunk=4)
 assert trainer.mesh is not None and trainer.mesh.shape == {{"seed": 2}}
 state = t.train(trainer, episodes=3)
 leaf = state["carry"].agent.actor["params"]["Dense_0"]["kernel"]
-print(json.dumps({{"devices": len(leaf.sharding.device_set),
+# the flow step per shard: jit's own partitioning all-gathers every FFT's input
+roll = jax.vmap(make_rollout(tiny_three(), 2))
+s0 = initial_state(tiny_three())
+flows = jax.tree.map(lambda x: jnp.broadcast_to(x, (2, *jnp.shape(x))), s0)
+flows, rot = shard_seeds((flows, jnp.zeros((2, 3))), 0, trainer.mesh)
+gathers = [
+    jax.jit(f).lower(flows, rot).compile().as_text().count("all-gather(")
+    for f in (roll, per_shard(roll, (0, 0), 0, trainer.mesh))
+]
+print(json.dumps({{"devices": len(leaf.sharding.device_set), "gathers": gathers,
                   "ret": state["history"]["ret"].tolist()}}))
 """
 
@@ -212,7 +226,9 @@ def test_seed_axis_is_sharded_over_two_forced_cpu_devices():
     assert out.returncode == 0, out.stderr[-2000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got["devices"] == 2
-    single = train(make(n_seeds=2), episodes=3)
+    # the flow's seeds are stepped per device, with no gather between them
+    assert got["gathers"][0] > 0 and got["gathers"][1] == 0
+    single = train(make(n_seeds=2, chunk=4), episodes=3)
     np.testing.assert_allclose(got["ret"], single["history"]["ret"], rtol=1e-5)
 
 
