@@ -307,9 +307,7 @@ def bare_acting_s(settings, repeats: int = 2) -> float:
     env, params = exp.env, exp.env_params
     action = jnp.asarray([-1.0, 1.0][: exp.task.action_dim], jnp.float32)
 
-    def episode(key):
-        _, state = env.reset(key, params)
-
+    def episode(key, state):
         def body(s, k):
             _, s, r, *_ = env.step(k, s, action, params)
             return s, r
@@ -317,9 +315,17 @@ def bare_acting_s(settings, repeats: int = 2) -> float:
         keys = jax.random.split(key, exp.task.n_actions)
         return jax.lax.scan(body, state, keys)[1]
 
-    run = jax.jit(jax.vmap(episode))
     keys = jax.random.split(jax.random.key(0), settings.seeds)
-    return best_time(run, keys, repeats=repeats)
+    # Every seed starts from the same developed wake, and a constant action without
+    # sensor noise does not read the key: vmapped over the keys alone, the flow would
+    # be unbatched and stepped once for all seeds. Each seed gets its own copy, as in
+    # training, where the exploration noise makes them differ.
+    _, state = env.reset(keys[0], params)
+    states = jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(x, (settings.seeds, *jnp.shape(x))), state
+    )
+    run = jax.jit(jax.vmap(episode))
+    return best_time(run, keys, states, repeats=repeats)
 
 
 def bench_train(args) -> dict:
