@@ -335,7 +335,9 @@ def bench_train(args) -> dict:
 
     Each episode's wall time is the trainer's (acting in chunks, storing, the 1000
     updates once the buffer holds a batch, the checkpoint and the records); the first
-    episode includes compilation, so the cost ratio uses episodes 2 and on.
+    episode compiles the acting and, on the paper's task (417 transitions an episode,
+    batch 512), the second compiles the updates, so the cost ratio uses episodes 3
+    and on (episode 2 where only two are compared).
     """
     import tempfile
 
@@ -371,7 +373,12 @@ def bench_train(args) -> dict:
     )
     over_bare = many_total / (bare * args.episodes)
     k = args.compare_episodes
-    ratio = float((np.mean(many[1:k]) / args.seeds) / np.mean(one[1:k]))
+    # Episode 1 compiles the acting, episode 2 (the paper's task: the first with a
+    # full batch) the critic updates: the ratio starts at episode 3 where there is one.
+    first = 3 if k >= 3 else 2
+    ratio = float(
+        (np.mean(many[first - 1 : k]) / args.seeds) / np.mean(one[first - 1 : k])
+    )
     # Ten episodes: the measured ones, and the rest at the mean of episodes 2 and on.
     ten = float(sum(many[:10]) + max(0, 10 - len(many)) * np.mean(many[1:]))
     measured = "measured" if len(many) >= 10 else "extrapolated"
@@ -386,6 +393,7 @@ def bench_train(args) -> dict:
         "many_total_s": many_total,
         "many_episode_s": many,
         "per_seed_cost_ratio": ratio,
+        "per_seed_cost_episodes": [first, k],
         "ten_episodes_s": ten,
         "ten_episodes_is": measured,
         "bare_acting_episode_s": bare,
@@ -409,8 +417,8 @@ def bench_train(args) -> dict:
         "and compiles)"
     )
     print(
-        f"  per-seed cost of {args.seeds} vmapped seeds / 1 seed (episodes 2-{k}): "
-        f"{ratio:.3f}"
+        f"  per-seed cost of {args.seeds} vmapped seeds / 1 seed (episodes "
+        f"{first}-{k}): {ratio:.3f}"
     )
     for name, ok in result["targets"].items():
         print(f"  target {name}: {'met' if ok else 'NOT met'}")

@@ -45,7 +45,7 @@ from experiments.flow_settings import FILTER_STARTS
 COMMAND = "experiments.drag_reduction"
 #: Options that may differ on ``--resume`` (how the run is executed, not what); the
 #: processes' options (``cli.DISTRIBUTED_OPTIONS``) are free in every command.
-FREE = ("distributed", "stop_after")
+FREE = ("stop_after",)
 
 
 def add_common_arguments(
