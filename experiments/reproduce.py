@@ -472,7 +472,8 @@ CORNER = ("--eps1-range=-5:-4.1667", "--eps2-range=4.1667:5")
 
 def gradient_policy_parts(small, folder):
     s = size(small)
-    seeds = {"published_code": 2 if small else 3, "paper": 1}
+    # small: one seed of each preset (a second one would only compile again)
+    seeds = {"published_code": 1 if small else 3, "paper": 1}
     episodes = ("--episodes", "2") if small else ()
     window = ("--window", "4") if small else ()
     # the static bar the feedback policy must beat, measured finer than 13 x 13

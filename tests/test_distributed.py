@@ -265,6 +265,8 @@ def test_two_processes_train_each_seed_as_one_process_does(cache, sweep, tmp_pat
     manifest = json.loads((two / "config.json").read_text())
     assert manifest["processes"] == 2 and len(manifest["devices"]) == 2
     assert manifest["state"]["done"] == 1
+    alone = json.loads((spread / "config.json").read_text())
+    assert alone["processes"] == 1 and len(alone["devices"]) == 2
     wrote = finish(launch(["--resume", str(two), "--no-progress"], two, logs,
                           "resumed", 2))  # fmt: skip
     assert wrote[1] == [], f"process 1 wrote into the run folder: {wrote[1]}"

@@ -314,22 +314,6 @@ def test_automatic_chunks_keep_calls_short():
     assert Settings(chunk=1000).auto_chunk(417, 16) == 417
 
 
-def test_two_forced_cpu_devices_share_the_seeds(cache, tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
-    run_dir = tmp_path / "two"
-    out = subprocess.run(
-        [sys.executable, "-m", "experiments.drag_reduction", *SMALL, "--episodes", "2",
-         "--seeds", "2", "--run-dir", str(run_dir)],
-        cwd=ROOT, capture_output=True, text=True, env=env, timeout=600,
-    )  # fmt: skip
-    assert out.returncode == 0, out.stderr[-2000:]
-    config = json.loads((run_dir / "config.json").read_text())
-    assert len(config["devices"]) == 2
-    rows = list(csv.DictReader(open(run_dir / "metrics.csv")))
-    assert len(rows) == 4 and all(np.isfinite(float(r["cd_all_mean"])) for r in rows)
-
-
 def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys, monkeypatch):
     """One run folder of the ablation holding a full run folder per case; the two
     reference points measured once for the three; a resume of the finished ablation
