@@ -40,6 +40,16 @@ def pytest_unconfigure(config):
         shutil.rmtree(_CACHE, ignore_errors=True)
 
 
+#: The longest test files (minutes each), started first: with two worker processes
+#: (pyproject's ``-n 2 --dist loadfile``) a long file started last leaves one core
+#: idle while it runs alone.
+LONGEST_FIRST = ("test_reproduce.py", "test_distributed.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: item.path.name not in LONGEST_FIRST)
+
+
 @pytest.fixture
 def x64():
     """Run one test in float64 (for gradient and symmetry checks), then switch back."""

@@ -362,8 +362,10 @@ def test_unfinished_connections_are_capped_and_a_good_call_follows(capfd):
     """60 connections that never finish a request, with ``max_connections`` 8: the
     server holds 8 (8 threads), answers the other 52 with 503 at once, drops the 8
     after the idle timeout; then a good call is answered, and a TankClient call made
-    while all 8 were taken got through by its retries."""
-    cap, idle, n = 8, 1.0, 60
+    while all 8 were taken got through by its retries. (The idle timeout is 2 s so
+    that a loaded machine, such as two test processes on two cores, has time to
+    accept the 8 before the checks.)"""
+    cap, idle, n = 8, 2.0, 60
     methods = {"ping": lambda: True, "tank.info": lambda: {"protocol": "T1"}}
     with serving(methods, idle_timeout=idle, max_connections=cap) as server:
         before = threading.active_count()
@@ -371,7 +373,12 @@ def test_unfinished_connections_are_capped_and_a_good_call_follows(capfd):
         socks = [raw(server) for _ in range(n)]
         for s in socks[:cap]:  # the first ones start a request, never finish it
             s.sendall(b"POST / HTTP/1.1\r\nHost: x\r\n")
-        time.sleep(0.3)
+        # the server accepts them in order: wait until it holds the 8 (bounded: a
+        # server that never reaches the cap fails the check below)
+        deadline = time.monotonic() + idle / 2
+        while server.connections < cap and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.1)  # any ninth would be held by now
         during = threading.active_count() - before
         held = server.connections
         with pytest.raises(xmlrpc.client.ProtocolError) as busy:
