@@ -58,9 +58,16 @@ class Part:
     tank: tuple[str, ...] | None = None
 
     def command_line(self, folder) -> str:
-        return " ".join(
-            ["python -m", self.module, *self.argv, "--run-dir", str(folder)]
+        """The part's command, in backquotes; a tank part's with the emulator it
+        drove (its noise and pacing are the study's conditions)."""
+        tank = () if self.tank is None else ("--tank", "URL")
+        line = " ".join(
+            ["python -m", self.module, *self.argv, "--run-dir", str(folder), *tank]
         )
+        if self.tank is None:
+            return f"`{line}`"
+        emulator = " ".join(["python -m jaxflow.tank --port 0", *self.tank])
+        return f"`{line}` against `{emulator}` at URL"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -746,9 +753,7 @@ def block(
         f"*{study.what}.* Regenerate alone: `python -m experiments.reproduce --only "
         f"{study.name}{flags} --run-dir DIR`. Runs: "
         + "; ".join(
-            f"`{p.command_line(f'DIR/{study.name}/{p.name}')}`".replace(
-                str(run_dir), "DIR"
-            )
+            p.command_line(f"DIR/{study.name}/{p.name}").replace(str(run_dir), "DIR")
             for p in parts
         )
         + f". Machine: {machine_text or machine()}. Wall time {wall / 60:.1f} min.\n\n"
