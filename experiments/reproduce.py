@@ -40,6 +40,9 @@ from experiments.settings import SettingsError
 
 COMMAND = "experiments.reproduce"
 GENERATED = "RESULTS.generated.md"
+#: the full study's small files as committed with the repository (README,
+#: "Regenerating RESULTS.md"); absent from a non-editable install
+COMMITTED = pathlib.Path(__file__).resolve().parents[1] / "results" / "reproduce"
 BLOCK = re.compile(
     r"<!-- reproduce: (?P<name>[\w.-]+) -->\n.*?<!-- /reproduce: (?P=name) -->",
     re.S,
@@ -694,6 +697,22 @@ def folder_status(folder: pathlib.Path) -> str:
     manifest = runs.read_json(folder / runs.MANIFEST, what="manifest")
     status = (manifest.get("state") or {}).get("status")
     return "finished" if status == "finished" else "unfinished"
+
+
+def finished_run(*folders) -> pathlib.Path | None:
+    """The first of ``folders`` whose manifest says its run finished, or None.
+
+    What the notebooks read: a run of one's own under ``runs/`` first, then the
+    committed study's folder (:data:`COMMITTED`); an absent, unfinished or unreadable
+    folder is passed over.
+    """
+    for folder in map(pathlib.Path, folders):
+        try:
+            if folder_status(folder) == "finished":
+                return folder
+        except (runs.RunError, OSError):
+            continue
+    return None
 
 
 def run_part(folder: pathlib.Path, part: Part, *, progress: bool) -> None:

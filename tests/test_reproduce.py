@@ -40,6 +40,13 @@ def test_folder_status(tmp_path):
     (tmp_path / "junk" / "x").write_text("")
     with pytest.raises(runs.RunError, match="manifest"):
         reproduce.folder_status(tmp_path / "junk")
+    # the notebooks' choice: the first finished folder, passing over the rest
+    other = runs.create(tmp_path / "other", "toy", settings={})
+    other.finish()
+    pick = reproduce.finished_run
+    assert pick(tmp_path / "none", tmp_path / "junk", run.path, other.path) == run.path
+    assert pick(tmp_path / "empty", other.path, run.path) == other.path
+    assert pick(tmp_path / "none", tmp_path / "junk") is None
 
 
 def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsys):
