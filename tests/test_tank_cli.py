@@ -132,19 +132,34 @@ def test_token_is_required_when_given(tmp_path):
 # -- the drive mode (protocol A's lab client) ----------------------------------------
 
 
+def drive(agent_url: str, *extra: str) -> subprocess.CompletedProcess:
+    """``python -m jaxflow.tank --drive-agent URL`` for one short lockstep tow."""
+    return subprocess.run(
+        command(
+            "--drive-agent",
+            agent_url,
+            "--episodes",
+            "1",
+            "--lockstep",
+            "--tow-s",
+            "1",
+            "--still-s",
+            "0.5",
+            *extra,
+        ),
+        cwd=ROOT,
+        env=server_env(),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
 def test_log_and_json_of_the_drive_mode(fake_agent, tmp_path):
     log, out = tmp_path / "lab.jsonl", tmp_path / "episodes.json"
     log.write_text('{"event": "earlier"}\n')
-    args = [
-        "--drive-agent",
+    done = drive(
         fake_agent.url,
-        "--episodes",
-        "1",
-        "--lockstep",
-        "--tow-s",
-        "1",
-        "--still-s",
-        "0.5",
         "--updates",
         "3",
         "--log",
@@ -152,14 +167,6 @@ def test_log_and_json_of_the_drive_mode(fake_agent, tmp_path):
         "--json",
         str(out),
         "--no-progress",
-    ]
-    done = subprocess.run(
-        command(*args),
-        cwd=ROOT,
-        env=server_env(),
-        capture_output=True,
-        text=True,
-        timeout=60,
     )
     assert done.returncode == 0, done.stderr
     assert done.stdout == ""  # --no-progress: no line per episode
@@ -170,28 +177,7 @@ def test_log_and_json_of_the_drive_mode(fake_agent, tmp_path):
 
 def test_drive_agent_from_the_command_line(fake_agent, tmp_path):
     log = tmp_path / "lab.jsonl"
-    done = subprocess.run(
-        command(
-            "--drive-agent",
-            fake_agent.url,
-            "--episodes",
-            "1",
-            "--lockstep",
-            "--tow-s",
-            "1",
-            "--still-s",
-            "0.5",
-            "--updates",
-            "3",
-            "--log",
-            str(log),
-        ),
-        cwd=ROOT,
-        env=server_env(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = drive(fake_agent.url, "--updates", "3", "--log", str(log))
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.splitlines()[-1])
     assert result["steps"] == 5 and result["kind"] == "train"
@@ -203,23 +189,6 @@ def test_drive_agent_from_the_command_line(fake_agent, tmp_path):
     "fake_agent", [dict(bad_reply="fault", bad_at=1)], indirect=True
 )
 def test_drive_agent_command_line_fails_loudly(fake_agent):
-    done = subprocess.run(
-        command(
-            "--drive-agent",
-            fake_agent.url,
-            "--episodes",
-            "1",
-            "--lockstep",
-            "--tow-s",
-            "1",
-            "--still-s",
-            "0.5",
-        ),
-        cwd=ROOT,
-        env=server_env(),
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    done = drive(fake_agent.url)
     assert done.returncode == 1
     assert "faulted on request_stochastic_action" in done.stderr
