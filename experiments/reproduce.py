@@ -523,13 +523,21 @@ def gradient_policy_parts(small, folder):
     return parts
 
 
+def _seconds(x) -> str | None:
+    return None if x is None else f"{x:.0f}"
+
+
 def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     rows = []
     corner = _summary(folder / parts[0].name)["best"]
     for part in parts[1:]:
         s = _summary(folder / part.name)
-        td3 = s.get("td3") or {}
         ref = s.get("reference") or {}
+        # TD3's main job with the same seed (its seeds ran as one vmapped program:
+        # its wall times are those of all its seeds at once)
+        seed = int(part.argv[part.argv.index("--seed") + 1])
+        td3 = s.get("td3") or {}
+        same = next((r for r in td3.get("per_seed", []) if r["seed"] == seed), {})
         rows.append(
             [
                 part.name.removeprefix("policy-"),
@@ -537,8 +545,13 @@ def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
                 s["best_cd_late"],
                 ref.get("cd_best"),
                 s.get("first_episode_at_95"),
-                None if s.get("wall_s_to_95") is None else f"{s['wall_s_to_95']:.0f}",
-                td3.get("first_episode_at_95"),
+                _seconds(s.get("wall_s_to_95")),
+                _seconds(s.get("wall_s_per_episode_median")),
+                same.get("final_cd_late"),
+                same.get("first_episode_at_95"),
+                _seconds(same.get("wall_s_to_95")),
+                _seconds(td3.get("wall_s_per_episode_median")),
+                td3.get("seeds"),
             ]
         )
     return _table(
@@ -549,7 +562,12 @@ def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
             "best static Cd",
             "first episode at 95 %",
             "wall s to 95 %",
-            "TD3: first episode at 95 %",
+            "s per episode",
+            "TD3 (same seed): final Cd",
+            "first episode at 95 %",
+            "wall s to 95 %",
+            "s per episode",
+            "seeds in TD3's program",
         ],
         rows,
     ) + (

@@ -69,6 +69,15 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     summary = json.loads((out / "main-paper" / "td3" / "summary.json").read_text())
     first = f"| 1 | {reproduce._cell(summary['cd_late_mean'][0][0])} |"
     assert first in main  # the table is the run's numbers
+    # the gradient policy beside TD3's main job of the same seed
+    policy = out / "gradient-policy" / "policy-paper-seed0" / "summary.json"
+    td3 = json.loads(policy.read_text())["td3"]["per_seed"][0]
+    row = next(
+        line.split(" | ")
+        for line in blocks["gradient-policy"].splitlines()
+        if line.startswith("| paper-seed0 |")
+    )
+    assert td3["seed"] == 0 and row[7] == reproduce._cell(td3["final_cd_late"])
     manifest = json.loads((out / runs.MANIFEST).read_text())
     assert manifest["state"]["status"] == "finished"
     assert set(manifest["state"]["wall_s"]) == set(reproduce.STUDIES)
