@@ -316,8 +316,35 @@ def power_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     )
     static = s.get("static_eta_max")
     if static:
-        text += f"\nBest static η along ε2 = −ε1: {_cell(static.get('eta'))}.\n"
+        text += (
+            f"\nBest static η along ε2 = −ε1: {_cell(static.get('eta'))} at ε2 = "
+            f"{static['eps2']:.2f}.\n"
+        )
+    sweep = folder.parent / "sweep-paper" / "sweep" / "summary.json"
+    if not sweep.is_file():
+        return text
+    sweep = runs.read_json(sweep, what="summary")
+    curve = sweep["eta_curve"]  # in the sweep-paper block too
+    # eta's Cd0 is the run's own (at rest, from the developed wake), the curve's the
+    # sweep's: the last episode's eta on the sweep's Cd0 compares like for like
+    shift = sweep["cd0"] - s["cd0"]
+    last = [e + shift for e in s["eta_late_mean"][-1]]
+    eps2 = s["eps2_late_mean"][-1]
+    text += (
+        f"\nCd0 in the reward: {_cell(s['cd0'])} (the run's own, control cylinders at "
+        f"rest); the curve's: {_cell(sweep['cd0'])}. On the sweep's Cd0 the last "
+        f"episode's η is {_mean_std(last)} at ε2 = {_mean_std(eps2, 2)} (mean ± std "
+        f"over seeds); the static η at the bound ε2 = {curve['eps2'][-1]:g} is "
+        f"{_cell(curve['eta'][-1])}.\n"
+    )
     return text
+
+
+def _mean_std(x: list[float], digits: int = 3) -> str:
+    import numpy as np
+
+    m, sd = float(np.mean(x)), float(np.std(x))
+    return f"{m:.{digits}f} ± {sd:.{digits}f}".replace("-", "−")
 
 
 def ablation_parts(small, folder):
