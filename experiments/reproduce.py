@@ -396,19 +396,31 @@ def ablation_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     rows = []
     for part in parts:
         s = _summary(folder / part.name)
-        late = s["cd_late_mean"]
-        means = [sum(r) / len(r) for r in late]
+        settings = s.get("settings") or {}
         first = (s.get("reference") or {}).get("first_episode_reaching_95")
         rows.append(
             [
                 part.name.removeprefix("case-"),
-                *means,
+                _cell(settings.get("sensor_noise")),
+                settings.get("filter"),
+                *(_mean_std(r) for r in s["cd_late_mean"]),
                 ", ".join("–" if f is None else str(f) for f in first or []),
             ]
         )
-    n = max(len(r) for r in rows) - 2
-    return _table(
-        ["case", *(f"ep. {e + 1}" for e in range(n)), "first episode at 95 %"], rows
+    n = max(len(r) for r in rows) - 4
+    return (
+        "True (noise-free) late-window mean Cd per training episode, mean ± std over "
+        "seeds; the first episode at 95 % of the best static reduction per seed:\n\n"
+        + _table(
+            [
+                "case",
+                "sensor noise σ",
+                "filter",
+                *(f"ep. {e + 1}" for e in range(n)),
+                "first episode at 95 %",
+            ],
+            rows,
+        )
     )
 
 
