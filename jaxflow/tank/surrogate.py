@@ -60,15 +60,20 @@ CD0 = 1.171
 CD_FALL = 0.451  # 1.171 - 0.72
 CD_RISE = 0.529  # 1.70 - 1.171
 CD_COROTATION = 0.10
+#: C_f = 0.027 / Re_d^(1/7) at the tank's Re_d ~ 1270, as the paper rounds it (Fan et
+#: al. 2020, §3.2); the rig's eps_max and d/D (protocol.TankFacts).
+TANK_C_F = 0.0097
+TANK_EPS_MAX = TankFacts.eps_max
+TANK_D_RATIO = TankFacts.d / TankFacts.D  # 1/8
 #: g(u) = G1 u + G2 u^2 + G3 u^3 (u >= 0): G1 the first-order fall from rest; G2, G3
-#: from g(1) = 1 and the static power optimum eta'(0.8) = 0 with C_f = 0.0097,
-#: eps_max = 3.66, d/D = 1/8 (module docstring).
+#: from g(1) = 1 and the static power optimum eta'(0.8) = 0 with the tank's C_f,
+#: eps_max and d/D (module docstring).
 G1 = 0.5
-G3 = (1.92 * 2 * 0.0097 * math.pi * 0.125 * 3.66**3 / CD_FALL - 1.46) / 0.32 + 0.5
+G3 = (
+    1.92 * 2 * TANK_C_F * math.pi * TANK_D_RATIO * TANK_EPS_MAX**3 / CD_FALL - 1.46
+) / 0.32 + 0.5
 G2 = 1.0 - G1 - G3
 CL_SLOPE = 0.8
-#: C_f = 0.027 / Re_d^(1/7) at the tank's Re_d ~ 1270 (Fan et al. 2020, §3.2).
-TANK_C_F = 0.0097
 #: The R of the published code's Kalman filter: variance of the 10 Hz measurements.
 PAPER_NOISE_VAR = 11.0
 #: Default std of the sensor noise of one 10 Hz average. At the filter's R = 11 (std
@@ -116,7 +121,11 @@ def static_coefficients(x1, x2) -> tuple[np.ndarray, np.ndarray]:
 
 
 def static_eta(
-    s, c_f: float = TANK_C_F, *, eps_max: float = 3.66, d_ratio: float = 0.125
+    s,
+    c_f: float = TANK_C_F,
+    *,
+    eps_max: float = TANK_EPS_MAX,
+    d_ratio: float = TANK_D_RATIO,
 ) -> np.ndarray:
     """Power-gain efficiency of static control on the anti-diagonal ``eps2 = -eps1 =
     s eps_max`` (Fan et al. 2020, §3.2): ``eta = (Cd0 - Cd) - C_f (pi d/D)(|eps1|^3 +
@@ -132,7 +141,10 @@ def static_eta(
 
 
 def best_static_eta(
-    c_f: float = TANK_C_F, *, eps_max: float = 3.66, d_ratio: float = 0.125
+    c_f: float = TANK_C_F,
+    *,
+    eps_max: float = TANK_EPS_MAX,
+    d_ratio: float = TANK_D_RATIO,
 ) -> tuple[float, float]:
     """``(s*, eta*)``: the best static control on the anti-diagonal, in closed form.
 
