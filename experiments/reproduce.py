@@ -31,6 +31,7 @@ import os
 import pathlib
 import platform
 import re
+import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -567,54 +568,89 @@ def _seconds(x) -> str | None:
 
 
 def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
-    rows = []
+    from experiments.flow_records import read_metrics
+
     corner = _summary(folder / parts[0].name)["best"]
+    mine, theirs = [], []
     for part in parts[1:]:
         s = _summary(folder / part.name)
         ref = s.get("reference") or {}
-        # TD3's main job with the same seed (its seeds ran as one vmapped program:
-        # its wall times are those of all its seeds at once)
         seed = int(part.argv[part.argv.index("--seed") + 1])
-        td3 = s.get("td3") or {}
-        same = next((r for r in td3.get("per_seed", []) if r["seed"] == seed), {})
-        rows.append(
+        preset = part.argv[part.argv.index("--preset") + 1]
+        label = f"{preset}, seed {seed}"
+        mine.append(
             [
-                part.name.removeprefix("policy-"),
+                label,
                 s["final_cd_late"],
                 s["best_cd_late"],
                 ref.get("cd_best"),
                 s.get("first_episode_at_95"),
                 _seconds(s.get("wall_s_to_95")),
                 _seconds(s.get("wall_s_per_episode_median")),
-                same.get("final_cd_late"),
-                same.get("first_episode_at_95"),
-                _seconds(same.get("wall_s_to_95")),
-                _seconds(td3.get("wall_s_per_episode_median")),
-                td3.get("seeds"),
             ]
         )
-    return _table(
+        # TD3's main job, the same seed: its training episodes and its deterministic
+        # policy after each; its seeds ran as one vmapped program, so a wall time is
+        # that of all its seeds at once (the program's episode, evaluation included)
+        td3_dir = folder.parent / f"main-{preset}" / "td3"
+        if not (td3_dir / "summary.json").is_file():
+            continue
+        t = _summary(td3_dir)
+        rows = read_metrics(td3_dir / "metrics.csv")
+        wall = {r["episode"]: r["wall_s"] for r in rows if r["seed"] == seed}
+        to = {e: sum(wall[k] for k in wall if k <= e) for e in wall}
+        tref = t.get("reference") or {}
+        train = (tref.get("first_episode_reaching_95") or [None] * (seed + 1))[seed]
+        det = (tref.get("first_eval_episode_reaching_95") or [None] * (seed + 1))[seed]
+        theirs.append(
+            [
+                label,
+                t["final_cd_late_per_seed"][seed],
+                train,
+                _seconds(to.get(train)),
+                (t.get("final_eval_cd_late_per_seed") or [None] * (seed + 1))[seed],
+                det,
+                _seconds(to.get(det)),
+                _seconds(statistics.median(wall.values())),
+                len(t["final_cd_late_per_seed"]),
+            ]
+        )
+    text = "The gradient policy (late-window mean Cd of each episode):\n\n" + _table(
         [
             "preset, seed",
             "final Cd",
             "best Cd",
             "best static Cd",
             "first episode at 95 %",
-            "wall s to 95 %",
+            "wall s to it",
             "s per episode",
-            "TD3 (same seed): final Cd",
-            "first episode at 95 %",
-            "wall s to 95 %",
-            "s per episode",
-            "seeds in TD3's program",
         ],
-        rows,
-    ) + (
+        mine,
+    )
+    if theirs:
+        text += (
+            "\nTD3's main job, the same seed (training episodes with their "
+            "exploration noise; the deterministic policy after each):\n\n"
+        ) + _table(
+            [
+                "preset, seed",
+                "training: final Cd",
+                "first episode at 95 %",
+                "wall s to it",
+                "deterministic: final Cd",
+                "first episode at 95 %",
+                "wall s to it",
+                "s per episode",
+                "seeds in its program",
+            ],
+            theirs,
+        )
+    return text + (
         f"\nFiner static sweep around the corner ({parts[0].name}, 5 x 5 over "
         "ε1 ∈ [−5, −4.17], ε2 ∈ [4.17, 5]): best "
         f"Cd {_cell(corner['cd'])} at ε1 = {corner['eps1']:g}, "
         f"ε2 = {corner['eps2']:g}.\n"
-    )
+    ).replace("= -", "= −")
 
 
 EMULATOR_BANNER = "tank emulator listening on "

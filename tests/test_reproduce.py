@@ -69,15 +69,18 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     summary = json.loads((out / "main-paper" / "td3" / "summary.json").read_text())
     first = f"| 1 | {reproduce._cell(summary['cd_late_mean'][0][0])} |"
     assert first in main  # the table is the run's numbers
-    # the gradient policy beside TD3's main job of the same seed
+    # the gradient policy, then TD3's main job of the same seed (training and
+    # deterministic), each a row of the runs' numbers
     policy = out / "gradient-policy" / "policy-paper-seed0" / "summary.json"
-    td3 = json.loads(policy.read_text())["td3"]["per_seed"][0]
-    row = next(
+    mine, td3 = (
         line.split(" | ")
         for line in blocks["gradient-policy"].splitlines()
-        if line.startswith("| paper-seed0 |")
+        if line.startswith("| paper, seed 0 |")
     )
-    assert td3["seed"] == 0 and row[7] == reproduce._cell(td3["final_cd_late"])
+    cell = reproduce._cell
+    assert mine[1] == cell(json.loads(policy.read_text())["final_cd_late"])
+    assert td3[1] == cell(summary["final_cd_late_per_seed"][0])
+    assert td3[4] == cell(summary["final_eval_cd_late_per_seed"][0])
     manifest = json.loads((out / runs.MANIFEST).read_text())
     assert manifest["state"]["status"] == "finished"
     assert set(manifest["state"]["wall_s"]) == set(reproduce.STUDIES)
