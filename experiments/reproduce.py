@@ -925,7 +925,8 @@ def build_parser():
         default=None,
         metavar="DIR",
         help="compute nothing: write the blocks of DIR's finished studies (e.g. the "
-        "committed results/reproduce) to --into, or print them; DIR is only read",
+        "committed results/reproduce; with --only, of those) to --into, or print "
+        "them; DIR is only read",
     )
     cli.add_run_arguments(p, run_dir_default="runs/reproduce-<time>")
     return p
@@ -1097,6 +1098,14 @@ def tables_from(args) -> int:
     wall = {k: v for k, v in (state.get("wall_s") or {}).items() if k in done}
     if not wall:
         raise runs.RunError(f"--tables-from {folder}: no study has finished there")
+    if args.only is not None:  # the blocks of these studies only
+        missing = [n for n in args.only if n not in wall]
+        if missing:
+            raise runs.RunError(
+                f"--tables-from {folder} --only: {', '.join(missing)} not finished "
+                f"there (finished: {', '.join(sorted(wall))})"
+            )
+        wall = {k: v for k, v in wall.items() if k in args.only}
     text = generated(folder, settings, wall, state.get("machines"))
     if args.into is None:
         print(text, end="")

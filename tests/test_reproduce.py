@@ -139,6 +139,24 @@ def test_every_study_has_parts_at_both_sizes(tmp_path):
             assert parts and all(p.module.startswith("experiments.") for p in parts)
 
 
+def test_tables_from_only_prints_the_named_finished_studies(capsys):
+    assert (
+        reproduce.main(
+            ["--tables-from", str(reproduce.COMMITTED), "--only", "sweep-paper"]
+        )
+        == 0
+    )
+    assert list(reproduce.read_blocks(capsys.readouterr().out)) == ["sweep-paper"]
+    # a study the folder has not finished is named, with what it has
+    manifest = json.loads((reproduce.COMMITTED / runs.MANIFEST).read_text())
+    todo = sorted(set(reproduce.STUDIES) - set(manifest["state"]["studies_done"]))
+    if todo:
+        with pytest.raises(SystemExit) as err:
+            reproduce.main(["--tables-from", str(reproduce.COMMITTED), "--only", *todo])
+        assert err.value.code == 2
+        assert f"{todo[0]} not finished there" in capsys.readouterr().err
+
+
 def test_results_md_blocks_are_what_the_committed_folder_generates(capsys):
     """RESULTS.md's blocks are never edited by hand: regenerating them from the
     committed ``results/reproduce`` (read only) gives the same text, block by block."""
