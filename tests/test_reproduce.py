@@ -165,8 +165,12 @@ def test_results_md_blocks_are_what_the_committed_folder_generates(capsys):
     if not (folder / runs.MANIFEST).is_file():
         pytest.skip("no committed reproduce folder")
     assert reproduce.main(["--tables-from", str(folder)]) == 0
-    fresh = reproduce.read_blocks(capsys.readouterr().out)
+    out = capsys.readouterr().out
+    fresh = reproduce.read_blocks(out)
     committed = reproduce.read_blocks((root / "RESULTS.md").read_text())
     assert fresh, "the committed folder names no finished study"
     for name, text in fresh.items():
         assert committed.get(name) == text, f"RESULTS.md block {name} differs"
+    # and the folder's own generated file is today's tables of it, not an older
+    # program's (regenerate it with --tables-from after copying a study in)
+    assert (folder / reproduce.GENERATED).read_text() == out
