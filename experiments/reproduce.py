@@ -325,7 +325,9 @@ def power_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     if not sweep.is_file():
         return text
     sweep = runs.read_json(sweep, what="summary")
-    curve = sweep["eta_curve"]  # in the sweep-paper block too
+    curve = sweep.get("eta_curve") or {}  # in the sweep-paper block too
+    if sweep.get("cd0") is None or not curve.get("eps2"):  # no eps = 0 in the grid
+        return text
     # eta's Cd0 is the run's own (at rest, from the developed wake), the curve's the
     # sweep's: the last episode's eta on the sweep's Cd0 compares like for like
     shift = sweep["cd0"] - s["cd0"]
@@ -564,7 +566,7 @@ def gradient_policy_parts(small, folder):
 
 
 def _seconds(x) -> str | None:
-    return None if x is None else f"{x:.0f}"
+    return None if x is None or x != x else f"{x:.0f}"  # x != x: NaN
 
 
 def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
@@ -589,30 +591,41 @@ def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
                 _seconds(s.get("wall_s_per_episode_median")),
             ]
         )
-        # TD3's main job, the same seed: its training episodes and its deterministic
-        # policy after each; its seeds ran as one vmapped program, so a wall time is
-        # that of all its seeds at once (the program's episode, evaluation included)
+        # TD3's main job, the same seed index: its training episodes and its
+        # deterministic policy after each; its seeds ran as one vmapped program, so a
+        # wall time is that of all its seeds at once (its episode, evaluation included)
         td3_dir = folder.parent / f"main-{preset}" / "td3"
-        if not (td3_dir / "summary.json").is_file():
+        if folder_status(td3_dir) != "finished":  # absent (--only) or unfinished
             continue
         t = _summary(td3_dir)
-        rows = read_metrics(td3_dir / "metrics.csv")
-        wall = {r["episode"]: r["wall_s"] for r in rows if r["seed"] == seed}
+        n_td3 = len(t["final_cd_late_per_seed"])
+        if seed >= n_td3:
+            continue
+
+        def at(key, source=t, seed=seed):
+            values = source.get(key) or []
+            return values[seed] if seed < len(values) else None
+
+        wall = {
+            r["episode"]: r["wall_s"]
+            for r in read_metrics(td3_dir / "metrics.csv")
+            if r["seed"] == seed
+        }
         to = {e: sum(wall[k] for k in wall if k <= e) for e in wall}
         tref = t.get("reference") or {}
-        train = (tref.get("first_episode_reaching_95") or [None] * (seed + 1))[seed]
-        det = (tref.get("first_eval_episode_reaching_95") or [None] * (seed + 1))[seed]
+        train = at("first_episode_reaching_95", tref)
+        det = at("first_eval_episode_reaching_95", tref)
         theirs.append(
             [
                 label,
-                t["final_cd_late_per_seed"][seed],
+                at("final_cd_late_per_seed"),
                 train,
                 _seconds(to.get(train)),
-                (t.get("final_eval_cd_late_per_seed") or [None] * (seed + 1))[seed],
+                at("final_eval_cd_late_per_seed"),
                 det,
                 _seconds(to.get(det)),
-                _seconds(statistics.median(wall.values())),
-                len(t["final_cd_late_per_seed"]),
+                _seconds(statistics.median(wall.values()) if wall else None),
+                n_td3,
             ]
         )
     text = "The gradient policy (late-window mean Cd of each episode):\n\n" + _table(
@@ -629,7 +642,7 @@ def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     )
     if theirs:
         text += (
-            "\nTD3's main job, the same seed (training episodes with their "
+            "\nTD3's main job, the same seed index (training episodes with their "
             "exploration noise; the deterministic policy after each):\n\n"
         ) + _table(
             [

@@ -40,16 +40,26 @@ def _printed(name: str, monkeypatch) -> str:
 
 
 def test_static_map_shows_the_committed_sweep(monkeypatch):
+    # a sweep of one's own under runs/ comes first (on a clean clone: the committed)
     folder = reproduce.finished_run(
         ROOT / "runs" / "sweep-paper", STUDY / "sweep-paper" / "sweep"
     )
     text = _printed("02_static_map.ipynb", monkeypatch)
+    n = json.loads((folder / "config.json").read_text())["n"]
     summary = json.loads((folder / "summary.json").read_text())
-    assert f"{folder}: 169 points (13 x 13)" in text
+    best = summary["best"]
+    assert f"{folder}: {n * n} points ({n} x {n})" in text
     assert f"Cd0 = {summary['cd0']:.3f}" in text
-    assert f"Cd* = {summary['best']['cd']:.3f} at eps1 = -5, eps2 = 5" in text
+    assert (
+        f"Cd* = {best['cd']:.3f} at eps1 = {best['eps1']:g}, eps2 = {best['eps2']:g}"
+        in text
+    )
 
 
+@pytest.mark.skipif(
+    reproduce.finished_run(STUDY / "main-paper" / "td3") is None,
+    reason="no committed main job here",
+)
 def test_rl_results_show_the_committed_main_job(monkeypatch):
     run = reproduce.finished_run(
         ROOT / "runs" / "drag-paper-s5", STUDY / "main-paper" / "td3"

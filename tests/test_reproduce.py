@@ -43,10 +43,11 @@ def test_folder_status(tmp_path):
     # the notebooks' choice: the first finished folder, passing over the rest
     other = runs.create(tmp_path / "other", "toy", settings={})
     other.finish()
+    going = runs.create(tmp_path / "going", "toy", settings={})  # unfinished
     pick = reproduce.finished_run
     assert pick(tmp_path / "none", tmp_path / "junk", run.path, other.path) == run.path
-    assert pick(tmp_path / "empty", other.path, run.path) == other.path
-    assert pick(tmp_path / "none", tmp_path / "junk") is None
+    assert pick(going.path, other.path, run.path) == other.path
+    assert pick(tmp_path / "none", tmp_path / "junk", going.path) is None
 
 
 def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsys):
@@ -139,22 +140,23 @@ def test_every_study_has_parts_at_both_sizes(tmp_path):
             assert parts and all(p.module.startswith("experiments.") for p in parts)
 
 
-def test_tables_from_only_prints_the_named_finished_studies(capsys):
+def test_tables_from_only_prints_the_named_finished_studies(tmp_path, capsys):
+    committed = reproduce.COMMITTED
+    if not (committed / runs.MANIFEST).is_file():
+        pytest.skip("no committed reproduce folder")
     assert (
-        reproduce.main(
-            ["--tables-from", str(reproduce.COMMITTED), "--only", "sweep-paper"]
-        )
-        == 0
+        reproduce.main(["--tables-from", str(committed), "--only", "sweep-paper"]) == 0
     )
     assert list(reproduce.read_blocks(capsys.readouterr().out)) == ["sweep-paper"]
     # a study the folder has not finished is named, with what it has
-    manifest = json.loads((reproduce.COMMITTED / runs.MANIFEST).read_text())
-    todo = sorted(set(reproduce.STUDIES) - set(manifest["state"]["studies_done"]))
-    if todo:
-        with pytest.raises(SystemExit) as err:
-            reproduce.main(["--tables-from", str(reproduce.COMMITTED), "--only", *todo])
-        assert err.value.code == 2
-        assert f"{todo[0]} not finished there" in capsys.readouterr().err
+    manifest = json.loads((committed / runs.MANIFEST).read_text())
+    manifest["state"].update(studies_done=["sweep-paper"], wall_s={"sweep-paper": 1.0})
+    (tmp_path / runs.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(SystemExit) as err:
+        reproduce.main(["--tables-from", str(tmp_path), "--only", "main-paper"])
+    assert err.value.code == 2
+    message = capsys.readouterr().err
+    assert "main-paper not finished there (finished: sweep-paper)" in message
 
 
 def test_results_md_blocks_are_what_the_committed_folder_generates(capsys):
