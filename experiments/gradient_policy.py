@@ -404,8 +404,9 @@ def check_td3(path, flag: str = "--td3") -> TD3Run:
 def td3_comparison(td3: TD3Run, threshold: float | None) -> dict:
     """Per seed of a main-job run folder: the first episode whose late mean Cd is
     within 95 % (``threshold``), the wall time to it (the run's episodes are one
-    vmapped program over its seeds, so a wall time is that of all its seeds), and the
-    last episode's Cd."""
+    vmapped program over its seeds, so a wall time is that of all its seeds, its
+    evaluation included), and the last episode's Cd; the same for the deterministic
+    policy evaluated after each episode where the run recorded it."""
     rows = td3.rows
     seeds = sorted({int(r["seed"]) for r in rows})
     episodes = sorted({int(r["episode"]) for r in rows})
@@ -413,16 +414,24 @@ def td3_comparison(td3: TD3Run, threshold: float | None) -> dict:
     cumulative = np.cumsum([wall[e] for e in episodes])
     out = {"folder": str(td3.folder), "seeds": len(seeds), "episodes": len(episodes),
            "per_seed": []}
-    for s in seeds:
-        cd = [float(r["cd_late_mean"]) for r in rows if int(r["seed"]) == s]
+
+    def reached(cd: list[float], tag: str) -> dict:
         first = None if threshold is None else first_at(cd, threshold)
-        out["per_seed"].append({
-            "seed": s,
-            "first_episode_at_95": first,
-            "wall_s_to_95": None if first is None else float(cumulative[first - 1]),
-            "final_cd_late": cd[-1],
-            "best_cd_late": min(cd),
-        })
+        return {f"first_{tag}episode_at_95": first,
+                f"wall_s_to_{tag}95": (None if first is None
+                                       else float(cumulative[first - 1])),
+                f"final_{tag}cd_late": cd[-1]}
+
+    for s in seeds:
+        mine = [r for r in rows if int(r["seed"]) == s]
+        cd = [float(r["cd_late_mean"]) for r in mine]
+        entry = {"seed": s, **reached(cd, ""), "best_cd_late": min(cd)}
+        # a run made before the evaluation's late window was recorded has no column
+        # (or NaN in it): no deterministic figures rather than NaN ones
+        ev = [float(r.get("eval_cd_late_mean", np.nan)) for r in mine]
+        if not any(np.isnan(ev)):
+            entry.update(reached(ev, "eval_"))
+        out["per_seed"].append(entry)
     out["wall_s_per_episode_median"] = float(np.median([wall[e] for e in episodes]))
     out["settings"] = {k: td3.settings.get(k) for k in ("preset", "seeds", "episodes")}
     return out

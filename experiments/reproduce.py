@@ -31,7 +31,6 @@ import os
 import pathlib
 import platform
 import re
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -570,7 +569,7 @@ def _seconds(x) -> str | None:
 
 
 def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
-    from experiments.flow_records import read_metrics
+    from experiments.gradient_policy import check_td3, td3_comparison
 
     corner = _summary(folder / parts[0].name)["best"]
     mine, theirs = [], []
@@ -597,35 +596,25 @@ def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
         td3_dir = folder.parent / f"main-{preset}" / "td3"
         if folder_status(td3_dir) != "finished":  # absent (--only) or unfinished
             continue
-        t = _summary(td3_dir)
-        n_td3 = len(t["final_cd_late_per_seed"])
-        if seed >= n_td3:
+        # one threshold for both tables: the gradient run's reference, else TD3's own
+        threshold = ref.get("threshold_95")
+        if threshold is None:
+            threshold = (_summary(td3_dir).get("reference") or {}).get("target_cd_95")
+        c = td3_comparison(check_td3(td3_dir), threshold)
+        r = next((e for e in c["per_seed"] if e["seed"] == seed), None)
+        if r is None:  # the TD3 run has fewer seeds
             continue
-
-        def at(key, source=t, seed=seed):
-            values = source.get(key) or []
-            return values[seed] if seed < len(values) else None
-
-        wall = {
-            r["episode"]: r["wall_s"]
-            for r in read_metrics(td3_dir / "metrics.csv")
-            if r["seed"] == seed
-        }
-        to = {e: sum(wall[k] for k in wall if k <= e) for e in wall}
-        tref = t.get("reference") or {}
-        train = at("first_episode_reaching_95", tref)
-        det = at("first_eval_episode_reaching_95", tref)
         theirs.append(
             [
                 label,
-                at("final_cd_late_per_seed"),
-                train,
-                _seconds(to.get(train)),
-                at("final_eval_cd_late_per_seed"),
-                det,
-                _seconds(to.get(det)),
-                _seconds(statistics.median(wall.values()) if wall else None),
-                n_td3,
+                r["final_cd_late"],
+                r["first_episode_at_95"],
+                _seconds(r["wall_s_to_95"]),
+                r.get("final_eval_cd_late"),
+                r.get("first_eval_episode_at_95"),
+                _seconds(r.get("wall_s_to_eval_95")),
+                _seconds(c["wall_s_per_episode_median"]),
+                c["seeds"],
             ]
         )
     text = "The gradient policy (late-window mean Cd of each episode):\n\n" + _table(

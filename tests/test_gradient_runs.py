@@ -6,6 +6,7 @@ to t = 1, windows of a few steps."""
 
 import csv
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -16,9 +17,11 @@ from experiments.gradient_policy import (
     ACTION_DT,
     PolicySettings,
     StaticSettings,
+    TD3Run,
     WindowsSettings,
     run_policy,
     run_windows,
+    td3_comparison,
 )
 from experiments.settings import SettingsError
 
@@ -326,6 +329,32 @@ def test_static_resume_of_a_finished_run_computes_nothing(tmp_path, capsys,
     refused(gradient_control.main, ["policy", "--resume", str(run)],
             "a run of experiments.gradient_control static, not of "
             "experiments.gradient_control policy", capsys)
+
+
+def test_td3_comparison_training_and_deterministic_episodes():
+    """Per seed: the first episode at or below the threshold and the cumulative wall
+    of the run's episodes to it, for the training episode and for the deterministic
+    evaluation after it; a run without the evaluation's column has no such figures."""
+    walls = {1: 10.0, 2: 20.0, 3: 40.0}
+    train = {0: [2.0, 1.5, 0.9], 1: [2.0, 1.9, 1.8]}
+    det = {0: [1.9, 0.8, 0.7], 1: [2.0, 0.95, 0.5]}
+    rows = [{"seed": s, "episode": e, "wall_s": walls[e],
+             "cd_late_mean": train[s][e - 1], "eval_cd_late_mean": det[s][e - 1]}
+            for e in walls for s in (0, 1)]
+    run = TD3Run(pathlib.Path("td3"), {"settings": {"seeds": 2}}, {}, rows)
+    out = td3_comparison(run, 1.0)
+    assert out["seeds"] == 2 and out["episodes"] == 3
+    assert out["wall_s_per_episode_median"] == 20.0
+    s0, s1 = out["per_seed"]
+    assert (s0["first_episode_at_95"], s0["wall_s_to_95"]) == (3, 70.0)
+    assert (s0["first_eval_episode_at_95"], s0["wall_s_to_eval_95"]) == (2, 30.0)
+    assert s1["first_episode_at_95"] is None and s1["wall_s_to_95"] is None
+    assert (s1["first_eval_episode_at_95"], s1["final_eval_cd_late"]) == (2, 0.5)
+    assert s1["best_cd_late"] == 1.8
+    for r in rows:
+        r["eval_cd_late_mean"] = np.nan
+    old = td3_comparison(run, 1.0)["per_seed"][0]
+    assert "first_eval_episode_at_95" not in old and old["first_episode_at_95"] == 3
 
 
 def test_policy_against_a_td3_folder_and_a_broken_checkpoint(tmp_path, capsys):
