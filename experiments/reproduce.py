@@ -395,24 +395,40 @@ def ablation_parts(small, folder):
 
 
 def ablation_tables(folder: pathlib.Path, parts: list[Part]) -> str:
+    def per_seed(firsts) -> str:
+        return ", ".join("–" if f is None else str(f) for f in firsts or [])
+
     rows = []
     for part in parts:
         s = _summary(folder / part.name)
         settings = s.get("settings") or {}
-        first = (s.get("reference") or {}).get("first_episode_reaching_95")
+        ref = s.get("reference") or {}
+        kalman = settings.get("filter") == "kalman"
+        start = settings.get("filter_start")
         rows.append(
             [
                 part.name.removeprefix("case-"),
                 _cell(settings.get("sensor_noise")),
-                settings.get("filter"),
+                # the case-I run that starts its estimate from the first observation
+                # reads apart from case I only here
+                (
+                    "Kalman from the first observation"
+                    if kalman and start == "first-observation"
+                    else "Kalman from x0 = 0"
+                    if kalman
+                    else "none"
+                ),
                 *(_mean_std(r) for r in s["cd_late_mean"]),
-                ", ".join("–" if f is None else str(f) for f in first or []),
+                per_seed(ref.get("first_episode_reaching_95")),
+                # a mean over seeds hides a split into learned and not learned
+                ", ".join(_cell(c) for c in s.get("final_cd_late_per_seed") or []),
             ]
         )
-    n = max(len(r) for r in rows) - 4
+    n = max(len(r) for r in rows) - 5
     return (
         "True (noise-free) late-window mean Cd per training episode, mean ± std over "
-        "seeds; the first episode at 95 % of the best static reduction per seed:\n\n"
+        "seeds; per seed, seed 0 first, the first training episode at 95 % of the "
+        "best static reduction and the last episode's Cd:\n\n"
         + _table(
             [
                 "case",
@@ -420,6 +436,7 @@ def ablation_tables(folder: pathlib.Path, parts: list[Part]) -> str:
                 "filter",
                 *(f"ep. {e + 1}" for e in range(n)),
                 "first episode at 95 %",
+                "last episode's Cd",
             ],
             rows,
         )
