@@ -40,14 +40,29 @@ def pytest_unconfigure(config):
         shutil.rmtree(_CACHE, ignore_errors=True)
 
 
-#: The longest test files (minutes each), started first: with two worker processes
-#: (pyproject's ``-n 2 --dist loadfile``) a long file started last leaves one core
-#: idle while it runs alone.
-LONGEST_FIRST = ("test_reproduce.py", "test_distributed.py")
+#: The longest test files, longest first (``--durations`` under two workers: the
+#: small reproduce study ~300 s, the main job's runs ~300 s, the two-process run and
+#: the trainer ~150 s each, ...), started in this order: with two worker processes
+#: (pyproject's ``-n 2 --dist loadfile --no-loadscope-reorder``; xdist's default
+#: would order files by their number of tests instead) a long file started last
+#: leaves one core idle while it runs alone.
+LONGEST_FIRST = (
+    "test_reproduce.py",
+    "test_drag_reduction.py",
+    "test_distributed.py",
+    "test_trainer.py",
+    "test_gradient_runs.py",
+    "04_gradient_baseline.ipynb",
+    "test_tank_link.py",
+    "test_bptt.py",
+    "03_rl_results.ipynb",
+    "test_bench_gpu.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):
-    items.sort(key=lambda item: item.path.name not in LONGEST_FIRST)
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 @pytest.fixture
