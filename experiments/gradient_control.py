@@ -503,6 +503,18 @@ def _print_policy(summary: dict) -> None:
 # -- the command line ------------------------------------------------------------------
 
 
+def _print_windows(rows: list[dict]) -> None:
+    """The study's table (``windows_study.csv``), as RESULTS.md quotes it."""
+    print("| k (actions) | window (D/U) | gradient norm, median [min, max] | mean "
+          "cosine between starts | mean cosine to the longest window, same start | "
+          "s per gradient |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['window']} | {r['window_t']:.3g} | {r['norm_median']:.3g} "
+              f"[{r['norm_min']:.3g}, {r['norm_max']:.3g}] | {r['cosine_mean']:.2f} | "
+              f"{r['cosine_to_longest']:.2f} | {r['wall_s']:.3g} |")
+
+
 def _default_dir(what):
     def name(args, s):
         tail = f"-k{s.window}" if what == "policy" else ""
@@ -559,6 +571,7 @@ def main(argv=None) -> int:
             with run:
                 rows = study_windows(run, s, finished=finished, progress=progress)
             summary = {"settings": s.to_dict(), "rows": rows, "run_dir": str(run.path)}
+            _print_windows(rows)
             print(f"run folder {run.path}")
         runs.write_output_json(args.json, summary)
     return 0
