@@ -1000,6 +1000,10 @@ def main(argv=None) -> int:
         with run:
             wall = dict(run.state.get("wall_s") or {})
             done = list(run.state.get("studies_done") or [])
+
+            def finished_walls() -> dict:  # a study's block needs it finished
+                return {k: v for k, v in wall.items() if k in done}
+
             machines = dict(run.state.get("machines") or {})
             bar = None
             if progress:
@@ -1017,11 +1021,16 @@ def main(argv=None) -> int:
                 parts = study.parts(settings.small, folder)
                 if bar is not None:
                     bar.set_postfix_str(name)
-                t0 = time.perf_counter()
+                # a study's wall is the sum of its parts' times, stored as each part
+                # ends: a study that spans invocations (kill -9, a session's end)
+                # keeps the time of the parts it finished before
+                wall.setdefault(name, 0.0)
                 for part in parts:
                     if folder_status(folder / part.name) != "finished":
+                        t0 = time.perf_counter()
                         run_part(folder / part.name, part, progress=progress)
-                wall[name] = wall.get(name, 0.0) + time.perf_counter() - t0
+                        wall[name] += time.perf_counter() - t0
+                        run.progress(len(done), wall_s=wall)
                 machines[name] = machine()
                 if name not in done:
                     done.append(name)
@@ -1030,10 +1039,10 @@ def main(argv=None) -> int:
                 run.progress(
                     len(done), studies_done=done, wall_s=wall, machines=machines
                 )
-                write_generated(run.path, settings, wall, machines)
+                write_generated(run.path, settings, finished_walls(), machines)
             if bar is not None:
                 bar.close()
-            text = write_generated(run.path, settings, wall, machines)
+            text = write_generated(run.path, settings, finished_walls(), machines)
             if prep.args.into is not None:
                 write_into(prep.args.into, text)
             run.finish()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import time
 
 import pytest
 
@@ -131,6 +132,31 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     assert reproduce.main(["--tables-from", str(out)]) == 0
     assert reproduce.read_blocks(capsys.readouterr().out) == blocks
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_a_study_cut_between_parts_keeps_the_time_of_the_parts_it_finished(
+    tmp_path, monkeypatch
+):
+    """A study's wall time is stored as each part ends, so a study that spans
+    invocations counts the parts finished before the kill, not only the last
+    invocation's; a study not yet finished gets no block."""
+    calls = []
+
+    def fake_part(folder, part, *, progress):
+        calls.append(part.name)
+        if len(calls) == 2:
+            raise RuntimeError("killed")
+        time.sleep(0.3)
+        runs.create(folder, part.module).finish()
+
+    monkeypatch.setattr(reproduce, "run_part", fake_part)
+    out = tmp_path / "repro"
+    argv = ["--small", "--only", "gradient-static", "--no-progress"]
+    with pytest.raises(RuntimeError, match="killed"):
+        reproduce.main([*argv, "--run-dir", str(out)])
+    state = json.loads((out / runs.MANIFEST).read_text())["state"]
+    assert state["wall_s"]["gradient-static"] >= 0.3
+    assert "gradient-static" not in (state.get("studies_done") or [])
 
 
 def test_every_study_has_parts_at_both_sizes(tmp_path):
