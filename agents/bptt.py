@@ -38,6 +38,7 @@ import numpy as np
 import optax
 
 from agents.networks import Actor
+from jaxflow import paper
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,8 +53,8 @@ class BPTTConfig:
     """
 
     window: int = 16
-    learning_rate: float = 1e-4
-    hidden: tuple[int, ...] = (256, 256)
+    learning_rate: float = paper.LEARNING_RATE
+    hidden: tuple[int, ...] = paper.HIDDEN
     clip_norm: float | None = None
     log_keys: tuple[str, ...] = ("cd", "cl", "eps")
 

@@ -16,6 +16,8 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
+from jaxflow import paper
+
 glorot_uniform = nn.initializers.glorot_uniform()
 zeros = nn.initializers.zeros_init()
 
@@ -28,7 +30,7 @@ class Actor(nn.Module):
     """Deterministic policy ``pi(s) = tanh(W3 relu(W2 relu(W1 s + b1) + b2) + b3)``."""
 
     action_dim: int
-    hidden: Sequence[int] = (256, 256)
+    hidden: Sequence[int] = paper.HIDDEN
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
@@ -41,7 +43,7 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """One action-value network ``Q(s, a)`` on the concatenation ``[s, a]``."""
 
-    hidden: Sequence[int] = (256, 256)
+    hidden: Sequence[int] = paper.HIDDEN
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
@@ -59,7 +61,7 @@ class TwinCritic(nn.Module):
     stacks their parameters on axis 0.
     """
 
-    hidden: Sequence[int] = (256, 256)
+    hidden: Sequence[int] = paper.HIDDEN
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:

@@ -103,6 +103,7 @@ from agents.tank_agent import (  # noqa: F401 - the names this module had
     ServeConfig,
     TankAgent,
 )
+from jaxflow import paper
 from jaxflow.envs.cylinders import (  # noqa: F401 - CASES, REWARDS: serve's names
     CASES,
     FILTERS,
@@ -548,18 +549,19 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--eps-max", type=float, default=TANK.eps_max,
                    help="largest rotation rate")
     a.add_argument("--c-f", type=float,
-                   default=skin_friction_coefficient(TANK_RE_D_SMALL),
+                   default=paper.skin_friction_coefficient(paper.TANK_RE_SMALL),
                    help="skin friction of the control cylinders in eta")
     a.add_argument("--cd0", type=float, default=0.0,
                    help="Cd0 in eta (0: the published reward; 1.171: the paper's)")
     a.add_argument("--explore-std", type=float, default=None,
                    help="exploration noise std (default 0.1; 0.01 for power)")
     a.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    a.add_argument("--hidden", type=int, nargs="+", default=[256, 256],
+    a.add_argument("--hidden", type=int, nargs="+", default=list(paper.HIDDEN),
                    metavar="WIDTH", help="hidden layer widths")
-    a.add_argument("--batch", type=int, default=512, help="batch size")
-    a.add_argument("--lr", type=float, default=1e-4, help="learning rate")
-    a.add_argument("--capacity", type=int, default=1_000_000,
+    a.add_argument("--batch", type=int, default=paper.BATCH_SIZE, help="batch size")
+    a.add_argument("--lr", type=float, default=paper.LEARNING_RATE,
+                   help="learning rate")
+    a.add_argument("--capacity", type=int, default=paper.BUFFER_CAPACITY,
                    help="replay buffer size")
     p.add_argument("--verbose", action="store_true", help="log every step")
     # The voltage mode's 0.5 rho U^2 D L: the published server divided by a 2 in

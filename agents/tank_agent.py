@@ -58,15 +58,13 @@ import numpy as np
 from agents import buffer as replay
 from agents import checkpoint
 from agents.td3 import TD3Config, TD3Params, make_td3
-from jaxflow import filters
+from jaxflow import filters, paper
 from jaxflow.envs.cylinders import (
     FILTERS,
     REWARD_PARAMS,
     REWARDS,
-    TANK_RE_D_SMALL,
     EnvParams,
     reward,
-    skin_friction_coefficient,
 )
 from jaxflow.tank import protocol
 
@@ -139,14 +137,14 @@ class ServeConfig:
     one_action: bool = False
     calibration: str | None = None  # the sensor's 6x6 calibration matrix file
     eps_max: float = TANK.eps_max
-    c_f: float = skin_friction_coefficient(TANK_RE_D_SMALL)
+    c_f: float = paper.skin_friction_coefficient(paper.TANK_RE_SMALL)
     cd0: float = 0.0
     explore_std: float | None = None
     seed: int = 0
-    hidden: tuple[int, ...] = (256, 256)
-    batch: int = 512
-    lr: float = 1e-4
-    capacity: int = 1_000_000
+    hidden: tuple[int, ...] = paper.HIDDEN
+    batch: int = paper.BATCH_SIZE
+    lr: float = paper.LEARNING_RATE
+    capacity: int = paper.BUFFER_CAPACITY
     verbose: bool = False
 
     def __post_init__(self):

@@ -41,6 +41,7 @@ from flax import struct
 
 from agents import buffer as replay
 from agents.networks import Actor, Critic, TwinCritic
+from jaxflow import paper
 
 Params = Any
 
@@ -54,10 +55,10 @@ class TD3Config:
 
     obs_dim: int
     action_dim: int
-    hidden: tuple[int, ...] = (256, 256)
-    batch_size: int = 512
-    capacity: int = 1_000_000
-    policy_delay: int = 2
+    hidden: tuple[int, ...] = paper.HIDDEN
+    batch_size: int = paper.BATCH_SIZE
+    capacity: int = paper.BUFFER_CAPACITY
+    policy_delay: int = paper.POLICY_DELAY
 
     def __post_init__(self):
         for name in ("obs_dim", "action_dim", "batch_size", "capacity",
@@ -102,12 +103,12 @@ class TD3Params:
     Gaussian exploration noise on the unit-box action (0.01 for the power task).
     """
 
-    learning_rate: float = 1e-4
-    gamma: float = 0.99
-    tau: float = 0.005
-    target_noise: float = 0.2
-    noise_clip: float = 0.5
-    explore_std: float = 0.1
+    learning_rate: float = paper.LEARNING_RATE
+    gamma: float = paper.GAMMA
+    tau: float = paper.TAU
+    target_noise: float = paper.TARGET_NOISE
+    noise_clip: float = paper.NOISE_CLIP
+    explore_std: float = paper.EXPLORE_STD
 
     def __post_init__(self):
         # Python numbers are checked; arrays and tracers (vmap, grad) pass.

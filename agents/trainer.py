@@ -72,6 +72,7 @@ from agents.td3 import (
     seed_keys,
     vmap_axes,
 )
+from jaxflow import paper
 
 MODES = ("random", "explore", "online")
 
@@ -112,7 +113,7 @@ class TrainConfig:
     horizon: int
     n_seeds: int = 1
     chunk: int | None = None
-    n_updates: int | None = 1000
+    n_updates: int | None = paper.UPDATES_PER_EPISODE
     warmup_episodes: int = 0
     eval_episodes: int = 1
     auto_reset: bool = False

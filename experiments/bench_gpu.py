@@ -39,14 +39,15 @@ import time
 
 from experiments import cli, runs
 from experiments.settings import SettingsError
+from jaxflow import paper
 
 #: The options whose defaults depend on the device: on a GPU (or any accelerator)...
 GPU_DEFAULTS = {
     "batches": (1, 8, 64, 256),
     "seeds_list": (5, 64),
-    "t_end": 130.0,  # the paper's episode
+    "t_end": paper.T_END,  # the paper's episode
     "steps": 160,
-    "batch": 512,  # the paper's TD3 minibatch
+    "batch": paper.BATCH_SIZE,  # the paper's TD3 minibatch
 }
 #: ... and where jax has only the CPU: a short check of the same path. The shorter
 #: episode holds 50 actions, so the TD3 minibatch shrinks below it: the updates start
@@ -141,7 +142,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     g.add_argument(
         "--t-start",
         type=float,
-        default=80.0,
+        default=paper.T_START,
         help="control starts from the developed wake here, D/U (cached)",
     )
     g.add_argument(
@@ -151,7 +152,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help=f"end of each episode, D/U ({default('t_end')}; 130 is the paper's)",
     )
     g.add_argument(
-        "--updates", type=cli.positive_int, default=1000, help="critic updates"
+        "--updates", type=cli.positive_int, default=paper.UPDATES_PER_EPISODE,
+        help="critic updates"
     )
     g.add_argument(
         "--batch",

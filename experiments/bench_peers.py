@@ -46,6 +46,7 @@ import time
 import numpy as np
 
 from experiments import cli, runs
+from jaxflow import paper
 
 #: The peers in the order they run, and the module each needs.
 PEERS = {"jaxflow": "jaxflow", "jax-cfd": "jax_cfd", "phiflow": "phi"}
@@ -611,7 +612,7 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
     p.add_argument("--preset", choices=tuple(PRESETS), default="paper")
     p.add_argument(
-        "--cells-per-d", type=cli.cells_per_d, default=24, metavar="N",
+        "--cells-per-d", type=cli.cells_per_d, default=paper.CELLS_PER_D, metavar="N",
         help="cells per D (paper: 24, a 384 x 192 grid)",
     )  # fmt: skip
     p.add_argument(

@@ -29,6 +29,8 @@ import xmlrpc.client
 
 import numpy as np
 
+from jaxflow import paper
+
 
 def _per_call(fn, n: int) -> list[float]:
     out = []
@@ -94,7 +96,7 @@ def protocol_t(steps: int) -> dict:
         client.call("tank.start_episode")
         rt = _per_call(lambda: client.call("tank.step", 0.1, -0.1), steps)
         client.call("tank.end_episode")
-        cfg = TrainConfig(horizon=env.n_actions, n_updates=1000)
+        cfg = TrainConfig(horizon=env.n_actions, n_updates=paper.UPDATES_PER_EPISODE)
         trainer = make_trainer(env, env.default_params, TD3Config(2, 2), cfg)
         carry = trainer.init(jax.random.split(jax.random.PRNGKey(0), 1))
         hp = TD3Params()

@@ -38,15 +38,18 @@ from agents.td3 import TD3Config, TD3Params, make_td3, seed_keys, vmap_axes
 from agents.trainer import seed_vmapped_update
 from experiments import cli, runs
 from experiments.settings import SettingsError
+from jaxflow import paper
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add this benchmark's options to ``parser`` (for ``experiments.benchmark``)."""
     parser.add_argument(
-        "--updates", type=cli.positive_int, default=1000, help="critic updates timed"
+        "--updates", type=cli.positive_int, default=paper.UPDATES_PER_EPISODE,
+        help="critic updates timed"
     )
     parser.add_argument(
-        "--batch", type=cli.positive_int, default=512, help="minibatch size"
+        "--batch", type=cli.positive_int, default=paper.BATCH_SIZE,
+        help="minibatch size"
     )
     cli.add_hidden_argument(parser)
     parser.add_argument(
@@ -264,15 +267,15 @@ def make_sb3(config: TD3Config, n_updates: int):
     model = SB3TD3(
         "MlpPolicy",
         _Dummy(),
-        learning_rate=1e-4,
+        learning_rate=paper.LEARNING_RATE,
         buffer_size=config.capacity,
         learning_starts=0,
         batch_size=config.batch_size,
-        tau=0.005,
-        gamma=0.99,
+        tau=paper.TAU,
+        gamma=paper.GAMMA,
         policy_delay=config.policy_delay,
-        target_policy_noise=0.2,
-        target_noise_clip=0.5,
+        target_policy_noise=paper.TARGET_NOISE,
+        target_noise_clip=paper.NOISE_CLIP,
         policy_kwargs={"net_arch": list(config.hidden)},
         device="cpu",
         seed=0,

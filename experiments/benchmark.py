@@ -30,6 +30,7 @@ import numpy as np
 
 from experiments import cli, runs
 from experiments.settings import SettingsError
+from jaxflow import paper
 
 
 def machine() -> dict:
@@ -530,7 +531,8 @@ def build_parser():
         help="2: Lily-Pad's Heun; 1: the lagged pressure",
     )
     tr.add_argument(
-        "--t-end", type=float, default=130.0, help="episode end, D/U (the paper's)"
+        "--t-end", type=float, default=paper.T_END,
+        help="episode end, D/U (the paper's)"
     )
     add_output_arguments(tr)
     tk = _subparser(

@@ -28,6 +28,7 @@ from collections.abc import Callable, Sequence
 
 from experiments import runs
 from experiments.settings import SettingsError
+from jaxflow import config, paper
 
 #: The coarsest grid the tests and small runs use: a control cylinder (d = D/8) then
 #: spans one cell. Fewer cells per D do not resolve the bodies at all.
@@ -215,7 +216,7 @@ def add_hidden_argument(g) -> None:
         "--hidden",
         type=positive_int,
         nargs="+",
-        default=[256, 256],
+        default=list(paper.HIDDEN),
         metavar="WIDTH",
         help="hidden layer widths of actor and critics",
     )
@@ -375,13 +376,13 @@ def add_point_window_arguments(g) -> None:
     g.add_argument(
         "--t-start",
         type=float,
-        default=80.0,
+        default=paper.T_START,
         help="the developed wake every point starts from, D/U (cached)",
     )
     g.add_argument(
         "--t-settle",
         type=float,
-        default=5.0,
+        default=paper.T_SETTLE,
         help="D/U after the start before averaging",
     )
     g.add_argument(
@@ -498,70 +499,27 @@ def add_flow_arguments(
     )
 
 
-#: Below the stability limit by this factor when the time step is scaled.
-DT_SAFETY = 0.8
-#: The paper's control interval (Fan et al., Table 1: 16 steps of 0.0075 D/U).
-ACTION_INTERVAL = 0.12
-
-
-def _paper_step() -> tuple[float, int]:
-    """The paper's time step and the resolution it belongs to (the FlowConfig
-    defaults, Fan et al. Table 1: 0.0075 D/U at 24 cells per D)."""
-    from jaxflow.config import FlowConfig
-
-    fields = {f.name: f.default for f in dataclasses.fields(FlowConfig)}
-    return fields["dt"], fields["cells_per_d"]
-
-
-def _round_down(x: float, digits: int = 3) -> float:
-    """``x`` rounded down to ``digits`` significant digits (0.019748 -> 0.0197)."""
-    q = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
-    return round(math.floor(x / q * (1 + 1e-12)) * q, 12)
-
-
 def default_dt(make, changes: dict, *, interval: float | None = None) -> float:
-    """The time step of a flow whose ``--dt`` was not given.
-
-    At the paper's 24 cells per D the paper's 0.0075 D/U (where it is stable: not
-    with rotation rates above 5). Elsewhere the paper's step
-    scaled with the cell, ``0.0075 * 24 / n``, but at most 0.8 times the stability
-    limit of that flow (its resolution, Re and largest rotation rate;
-    ``FlowConfig.max_stable_dt``); then, with ``interval`` (a control interval in D/U),
-    shortened to ``interval / k`` for the smallest whole ``k``, else rounded down to
-    three significant digits (0.0197 at 8 cells per D with |eps| <= 5, 0.00475 at 32).
-    ``make(**changes)`` builds the flow (``changes`` holds ``cells_per_d``).
-    """
-    paper_dt, paper_cells = _paper_step()
-    n = int(changes.get("cells_per_d", paper_cells))
+    """:func:`jaxflow.config.default_dt`, a refused flow one :class:`SettingsError`
+    line."""
     try:
-        limit = make(**{**changes, "dt": 1e-9}).max_stable_dt
+        return config.default_dt(make, changes, interval=interval)
     except ValueError as err:
         raise SettingsError(str(err)) from None
-    if n == paper_cells and paper_dt <= limit:
-        return paper_dt
-    raw = min(paper_dt * paper_cells / n, DT_SAFETY * limit)
-    if interval is not None:
-        return interval / math.ceil(interval / raw - 1e-9)
-    return _round_down(raw)
 
 
-def steps_per_interval(dt: float, interval: float = ACTION_INTERVAL) -> int:
-    """Whole solver steps in one control interval; a ``dt`` that does not divide it
-    is one :class:`SettingsError` line naming a ``dt`` that does."""
-    steps = interval / dt
-    if abs(steps - round(steps)) > 1e-6 * steps:
-        k = max(1, round(steps))
-        raise SettingsError(
-            f"dt = {dt:g}: the control interval of {interval:g} D/U (the paper's) is "
-            f"{steps:.3f} steps of it, not a whole number; give dt = {interval:g}/k, "
-            f"e.g. {interval / k:.6g}"
-        )
-    return round(steps)
+def steps_per_interval(dt: float, interval: float = paper.ACTION_DT) -> int:
+    """:func:`jaxflow.config.steps_per_interval`, a ``dt`` that does not divide the
+    interval one :class:`SettingsError` line."""
+    try:
+        return config.steps_per_interval(dt, interval)
+    except ValueError as err:
+        raise SettingsError(str(err)) from None
 
 
 def build_flow(make, changes: dict, *, interval: float | None = None):
-    """``make(**changes)`` with :func:`default_dt` unless ``changes`` has a ``dt``;
-    a refused flow is one :class:`SettingsError` line."""
+    """``make(**changes)`` with :func:`jaxflow.config.default_dt` unless ``changes``
+    has a ``dt``; a refused flow is one :class:`SettingsError` line."""
     if changes.get("dt") is None:
         changes = {**changes, "dt": default_dt(make, changes, interval=interval)}
     try:

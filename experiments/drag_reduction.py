@@ -41,6 +41,7 @@ import sys
 
 from experiments import cli, runs
 from experiments.flow_settings import FILTER_STARTS
+from jaxflow import paper
 
 COMMAND = "experiments.drag_reduction"
 #: Options that may differ on ``--resume`` (how the run is executed, not what); the
@@ -49,7 +50,8 @@ FREE = ("stop_after",)
 
 
 def add_common_arguments(
-    p: argparse.ArgumentParser, *, episodes: int = 10, explore_std: float = 0.1
+    p: argparse.ArgumentParser, *, episodes: int = 10,
+    explore_std: float = paper.EXPLORE_STD
 ):
     """Options shared by the flow-control experiments (the run folder's too)."""
     from jaxflow.envs.cylinders import PRESETS
@@ -66,17 +68,17 @@ def add_common_arguments(
     g.add_argument(
         "--t-start",
         type=float,
-        default=80.0,
+        default=paper.T_START,
         help="control starts from the developed wake here, D/U (cached; at least one "
         "time step)",
     )
     g.add_argument(
-        "--t-end", type=float, default=130.0, help="end of each episode, D/U"
+        "--t-end", type=float, default=paper.T_END, help="end of each episode, D/U"
     )
     g.add_argument(
         "--t-settle",
         type=float,
-        default=5.0,
+        default=paper.T_SETTLE,
         help="D/U after the start before the late window, over which every "
         "per-episode mean is taken (t >= t_start + t_settle)",
     )
@@ -94,7 +96,8 @@ def add_common_arguments(
         "code's) or the episode's first observation",
     )
     g.add_argument(
-        "--eps-max", type=float, default=5.0, help="largest rotation rate (<= 5)"
+        "--eps-max", type=float, default=paper.EPS_MAX,
+        help="largest rotation rate (<= 5)"
     )
     g = p.add_argument_group("learning")
     g.add_argument(
@@ -119,13 +122,15 @@ def add_common_arguments(
         help="actions per compiled call (default: about 5 s of work on a 2-core CPU)",
     )
     g.add_argument(
-        "--updates", type=cli.positive_int, default=1000, help="critic updates"
+        "--updates", type=cli.positive_int, default=paper.UPDATES_PER_EPISODE,
+        help="critic updates"
     )
-    g.add_argument("--lr", type=float, default=1e-4, help="learning rate")
+    g.add_argument("--lr", type=float, default=paper.LEARNING_RATE,
+                   help="learning rate")
     g.add_argument(
         "--batch",
         type=cli.positive_int,
-        default=512,
+        default=paper.BATCH_SIZE,
         help="batch per update (at most the run's transitions)",
     )
     cli.add_hidden_argument(g)

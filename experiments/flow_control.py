@@ -82,7 +82,6 @@ from experiments.flow_reference import (
     sweep_reference,
 )
 from experiments.flow_settings import (
-    ACTION_DT,
     CHUNK_BUDGET_S,
     DRAG_COMMAND,
     OPTION_OF,
@@ -98,7 +97,6 @@ from jaxflow import validate
 from jaxflow.envs.cylinders import CASES, FILTERS, PRESETS, REWARDS
 
 __all__ = [
-    "ACTION_DT",
     "CASES",
     "CHUNK_BUDGET_S",
     "DRAG_COMMAND",

@@ -19,7 +19,7 @@ import numpy as np
 from experiments import cli, runs
 from experiments.cli import MIN_CELLS_PER_D
 from experiments.settings import SettingsBase, SettingsError
-from jaxflow import validate
+from jaxflow import paper, validate
 from jaxflow.envs.cylinders import CASES, FILTERS, PRESETS, REWARDS
 
 #: The commands whose run folders this library writes.
@@ -31,9 +31,9 @@ CHUNK_BUDGET_S = 5.0
 #: Measured cost of one solver step on the paper grid, per flow in a vmapped batch
 #: (BENCHMARKS.md, 2-core CPU): the basis of the automatic chunk length.
 STEP_COST_S = {1: 1.2e-3, 2: 1.9e-3}
-PAPER_CELLS = 384 * 192
-#: The control interval, D/U (Fan et al., Table 1: 16 steps of 0.0075 at 24 cells/D).
-ACTION_DT = cli.ACTION_INTERVAL
+PAPER_CELLS = round(paper.LENGTH * paper.CELLS_PER_D) * round(
+    paper.HEIGHT * paper.CELLS_PER_D
+)
 
 
 def _number(name, value, **bounds) -> float:
@@ -68,21 +68,21 @@ class Settings(SettingsBase):
     """
 
     preset: str = "paper"
-    cells_per_d: int = 24
+    cells_per_d: int = paper.CELLS_PER_D
     re: float | None = None
     domain: tuple[float, ...] | None = None  # (length, height) in D
     immersion: str | None = None
     dt: float | None = None  # None: default_dt at this resolution
     projections: int = 2
-    t_start: float = 80.0
-    t_end: float = 130.0
-    t_settle: float = 5.0  # the late window: t >= t_start + t_settle
+    t_start: float = paper.T_START
+    t_end: float = paper.T_END
+    t_settle: float = paper.T_SETTLE  # the late window: t >= t_start + t_settle
     reward: str = "drag"
     filter: str = "none"
     case: str | None = None
     sensor_noise: float = 0.0
     filter_start: str = "x0"  # the Kalman estimate's start: FILTER_STARTS
-    eps_max: float = 5.0
+    eps_max: float = paper.EPS_MAX
     one_action: bool = False  # power task: eps1 = -eps2
     cd0: float | None = None  # power reward's Cd0; None: measured
     c_f: float | None = None  # None: 0.027 / Re_d^(1/7) at the flow's Re
@@ -91,15 +91,15 @@ class Settings(SettingsBase):
     seed: int = 0
     eval_every: int | None = None
     chunk: int | None = None  # actions per compiled call; None: automatic
-    learning_rate: float = 1e-4
-    batch_size: int = 512
-    hidden: tuple[int, ...] = (256, 256)
-    updates: int = 1000
-    explore_std: float = 0.1
-    gamma: float = 0.99
-    tau: float = 0.005
-    target_noise: float = 0.2
-    noise_clip: float = 0.5
+    learning_rate: float = paper.LEARNING_RATE
+    batch_size: int = paper.BATCH_SIZE
+    hidden: tuple[int, ...] = paper.HIDDEN
+    updates: int = paper.UPDATES_PER_EPISODE
+    explore_std: float = paper.EXPLORE_STD
+    gamma: float = paper.GAMMA
+    tau: float = paper.TAU
+    target_noise: float = paper.TARGET_NOISE
+    noise_clip: float = paper.NOISE_CLIP
     capacity: int | None = None  # None: every transition of the run (<= 1e6)
 
     def check(self) -> None:
@@ -180,12 +180,12 @@ class Settings(SettingsBase):
             raise SettingsError("reward 'power' needs one_action=True (eps1 = -eps2)")
         # -- what the flow makes of them ------------------------------------------
         flow = self.flow_config()
-        steps = cli.steps_per_interval(flow.dt, ACTION_DT)
+        steps = cli.steps_per_interval(flow.dt, paper.ACTION_DT)
         if steps > HISTORY:
             raise SettingsError(
                 f"dt = {flow.dt:g} makes a control interval {steps} steps; the "
                 f"cached wake keeps the forces of {HISTORY} (dt >= "
-                f"{ACTION_DT / HISTORY:g})"
+                f"{paper.ACTION_DT / HISTORY:g})"
             )
         if round(self.t_start / flow.dt) < 1:
             raise SettingsError(
@@ -239,7 +239,7 @@ class Settings(SettingsBase):
         from jaxflow.config import PRESETS as FLOWS
 
         return cli.default_dt(
-            FLOWS[self.preset], self.flow_changes(), interval=ACTION_DT
+            FLOWS[self.preset], self.flow_changes(), interval=paper.ACTION_DT
         )
 
     def flow_config(self):
@@ -257,7 +257,7 @@ class Settings(SettingsBase):
         try:
             return CylinderTask(
                 flow=flow,
-                steps_per_action=int(round(ACTION_DT / flow.dt)),
+                steps_per_action=int(round(paper.ACTION_DT / flow.dt)),
                 t_start=self.t_start,
                 t_end=self.t_end,
                 one_action=self.one_action,

@@ -28,6 +28,7 @@ import math
 
 from experiments import cli, runs
 from experiments.settings import SettingsError
+from jaxflow import paper
 
 #: The resolutions studied by default (cells per D).
 CELLS = "12,16,24,32,48,64,96,128"
@@ -56,7 +57,7 @@ def build_parser():
         "stability limit)",
     )
     g = p.add_argument_group("the layout, the point and the windows")
-    g.add_argument("--gap", type=float, default=0.025, help="surface gap g/D")
+    g.add_argument("--gap", type=float, default=paper.GAP, help="surface gap g/D")
     g.add_argument(
         "--u-in",
         type=float,

@@ -74,6 +74,7 @@ from experiments.gradient_policy import (
     windows_extra,
 )
 from experiments.settings import require
+from jaxflow import paper
 from jaxflow.envs.cylinders import PRESETS
 
 PROG = "python -m experiments.gradient_control"
@@ -91,19 +92,19 @@ _positive_float = cli.number(0, low_open=True)
 def _add_common(q, *, t_end: bool) -> None:
     cli.add_flow_arguments(q, presets=PRESETS)
     g = q.add_argument_group("task")
-    g.add_argument("--t-start", type=float, default=80.0,
+    g.add_argument("--t-start", type=float, default=paper.T_START,
                    help="where control starts (D/U): the developed wake's time")
     if t_end:
-        g.add_argument("--t-end", type=float, default=130.0,
+        g.add_argument("--t-end", type=float, default=paper.T_END,
                        help="where each episode ends (D/U)")
-    g.add_argument("--eps-max", type=float, default=5.0,
+    g.add_argument("--eps-max", type=float, default=paper.EPS_MAX,
                    help="largest rotation rate |eps| (<= the flow's 5)")
 
 
 def _add_static(q) -> None:
     _add_common(q, t_end=False)
     g = q.add_argument_group("descent")
-    g.add_argument("--t-settle", type=float, default=5.0,
+    g.add_argument("--t-settle", type=float, default=paper.T_SETTLE,
                    help="D/U after --t-start before averaging")
     g.add_argument("--t-average", type=float, default=10.0,
                    help="length of the averaging window (D/U)")

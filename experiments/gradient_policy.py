@@ -43,14 +43,12 @@ from experiments import cli, runs
 from experiments.flow_records import read_metrics, write_rows
 from experiments.flow_reference import sweep_reference
 from experiments.settings import SettingsBase, SettingsError, require
-from jaxflow import validate
+from jaxflow import paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 #: Mean drag is measured over t >= t_start + LATE (the main job's criterion), or over
 #: the second half of an episode shorter than 2 LATE.
 LATE = 5.0
-#: The paper's control interval (Fan et al., Table 1: 16 steps of 0.0075 D/U).
-ACTION_DT = cli.ACTION_INTERVAL
 MIN_CELLS_PER_D = cli.MIN_CELLS_PER_D
 #: The run folders' commands, one per subcommand of ``experiments.gradient_control``.
 COMMANDS = {
@@ -80,13 +78,13 @@ class FlowSettings(SettingsBase):
     """
 
     preset: str = "paper"
-    cells_per_d: int = 24
+    cells_per_d: int = paper.CELLS_PER_D
     re: float | None = None
     domain: tuple[float, ...] | None = None  # (length, height) in D
     immersion: str | None = None
     dt: float | None = None
-    t_start: float = 80.0
-    eps_max: float = 5.0
+    t_start: float = paper.T_START
+    eps_max: float = paper.EPS_MAX
 
     #: Whether the command acts every control interval (then ``dt`` must divide it).
     acts = True
@@ -115,13 +113,7 @@ class FlowSettings(SettingsBase):
         validate.number("eps_max", self.eps_max, low=0, low_open=True,
                         error=SettingsError)
         if self.dt is not None and self.acts:
-            steps = ACTION_DT / self.dt
-            if abs(steps - round(steps)) > 1e-6 * steps:
-                k = max(1, round(steps))
-                raise SettingsError(
-                    f"dt = {self.dt:g}: the control interval of {ACTION_DT:g} D/U (the "
-                    f"paper's) is {steps:.3f} steps of it, not a whole number; give "
-                    f"dt = {ACTION_DT:g}/k, e.g. {ACTION_DT / k:.6g}")
+            cli.steps_per_interval(self.dt)
         flow = self.flow()
         if self.eps_max > flow.max_rotation:
             raise SettingsError(
@@ -148,11 +140,11 @@ class FlowSettings(SettingsBase):
         changes = {**self.flow_changes(), "dt": self.dt}
         # the control interval's whole steps for every command of the task, the
         # static ones too, so that a sweep, a static descent and a policy share a flow
-        return cli.build_flow(FLOWS[self.preset], changes, interval=ACTION_DT)
+        return cli.build_flow(FLOWS[self.preset], changes, interval=paper.ACTION_DT)
 
     @property
     def steps_per_action(self) -> int:
-        return max(1, round(ACTION_DT / self.time_step))
+        return max(1, round(paper.ACTION_DT / self.time_step))
 
 
 def _check_t_end(s) -> None:
@@ -160,10 +152,10 @@ def _check_t_end(s) -> None:
     if not s.t_end > s.t_start:
         raise SettingsError(
             f"t_end must be after t_start = {s.t_start:g}, got {s.t_end:g}")
-    if s.t_end - s.t_start < ACTION_DT - 1e-9:
+    if s.t_end - s.t_start < paper.ACTION_DT - 1e-9:
         raise SettingsError(
             f"t_end - t_start = {s.t_end - s.t_start:g} D/U is shorter than one "
-            f"control interval ({ACTION_DT:g} D/U)")
+            f"control interval ({paper.ACTION_DT:g} D/U)")
 
 
 def _task(s):
@@ -181,7 +173,7 @@ class PolicySettings(FlowSettings):
     """``gradient_control policy``: the actor trained by truncated BPTT over windows of
     ``window`` actions, ``episodes`` episodes from the developed wake."""
 
-    t_end: float = 130.0
+    t_end: float = paper.T_END
     window: int = 16
     learning_rate: float = 1e-3
     clip_norm: float | None = None
@@ -209,7 +201,7 @@ class WindowsSettings(FlowSettings):
     """``gradient_control windows``: the gradient at the initial actor for each window
     length in ``windows``, from ``starts`` states ``spacing`` actions apart."""
 
-    t_end: float = 130.0
+    t_end: float = paper.T_END
     seed: int = 0
     windows: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64, 128)
     starts: int = 5
@@ -244,7 +236,7 @@ class StaticSettings(FlowSettings):
     (``eps1``, ``eps2``), the objective the main cylinder's mean Cd over ``t_average``
     D/U after ``t_settle`` D/U from the developed wake at ``t_start``."""
 
-    t_settle: float = 5.0
+    t_settle: float = paper.T_SETTLE
     t_average: float = 10.0
     eps1: float = 0.0
     eps2: float = 0.0

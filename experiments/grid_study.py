@@ -29,7 +29,7 @@ import time
 
 from experiments import cli, runs
 from experiments.settings import SettingsBase, SettingsError
-from jaxflow import validate
+from jaxflow import paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 COMMAND = "experiments.grid_study"
@@ -48,8 +48,8 @@ class GridStudySettings(SettingsBase):
     domain: tuple[float, ...] | None = None  # (length, height) in D
     immersion: str | None = None
     dt: float | None = None  # None: scaled with the cell (time_step)
-    t_start: float = 80.0
-    t_settle: float = 5.0
+    t_start: float = paper.T_START
+    t_settle: float = paper.T_SETTLE
     t_average: float = 10.0
 
     def check(self) -> None:

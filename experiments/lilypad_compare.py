@@ -26,6 +26,7 @@ import numpy as np
 from experiments import cli, runs
 from experiments.momentum_balance import flow_config
 from experiments.settings import SettingsError
+from jaxflow import paper
 
 DEFAULT_SNAPSHOT = (
     pathlib.Path(__file__).resolve().parents[2]
@@ -58,7 +59,7 @@ def build_parser():
     g.add_argument(
         "--t-start",
         type=float,
-        default=80.0,
+        default=paper.T_START,
         help="our developed (uncontrolled, cached) wake to continue, D/U",
     )
     g.add_argument(

@@ -23,6 +23,7 @@ import time
 
 from experiments import cli, runs
 from experiments.settings import SettingsError
+from jaxflow import paper
 
 
 def build_parser():
@@ -48,13 +49,13 @@ def build_parser():
     g.add_argument(
         "--t-start",
         type=float,
-        default=80.0,
+        default=paper.T_START,
         help="the developed (uncontrolled, cached) wake to start from, D/U",
     )
     g.add_argument(
         "--t-settle",
         type=float,
-        default=5.0,
+        default=paper.T_SETTLE,
         help="D/U at the rotation after --t-start before averaging",
     )
     g.add_argument(

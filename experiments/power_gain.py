@@ -25,6 +25,7 @@ import argparse
 import sys
 
 from experiments import cli, drag_reduction
+from jaxflow import paper
 
 COMMAND = "experiments.power_gain"
 
@@ -33,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     from jaxflow.envs.cylinders import FILTERS
 
     p = cli.make_parser("python -m experiments.power_gain", __doc__)
-    drag_reduction.add_common_arguments(p, explore_std=0.01)
+    drag_reduction.add_common_arguments(p, explore_std=paper.EXPLORE_STD_POWER)
     g = p.add_argument_group("power task")
     g.add_argument(
         "--cd0",

@@ -32,7 +32,7 @@ import numpy as np
 
 from experiments import cli, runs
 from experiments.settings import SettingsBase, SettingsError, require
-from jaxflow import validate
+from jaxflow import paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 FORCES = ("total", "pressure")
@@ -50,7 +50,7 @@ class SimulateSettings(SettingsBase):
 
     preset: str = "paper"
     single: bool = False  # the main cylinder only
-    cells_per_d: int = 24
+    cells_per_d: int = paper.CELLS_PER_D
     re: float | None = None
     domain: tuple[float, ...] | None = None  # (length, height) in D
     x0: float | None = None  # main cylinder centre from the inlet, in D

@@ -38,7 +38,7 @@ import numpy as np
 
 from experiments import cli, runs
 from experiments.settings import SettingsBase, SettingsError
-from jaxflow import validate
+from jaxflow import paper, validate
 from jaxflow.envs.cylinders import PRESETS, skin_friction_coefficient
 
 COMMAND = "experiments.static_sweep"
@@ -55,9 +55,6 @@ COLUMNS = [
     "cdp_mean",
     "clp_mean",
 ]
-#: The tank's C_f (Fan et al. 2020): 0.027 / Re_d^(1/7) at Re_d = 1270. The sweep's
-#: eta uses the same formula at the swept flow's Re_d unless told otherwise.
-C_F_TANK = 0.0097
 #: Largest |eps| the flows are built for (FlowConfig.max_rotation of the presets).
 EPS_LIMIT = 5.0
 #: Rough device memory of one flow of a vmapped batch, in arrays of the grid's size
@@ -70,19 +67,19 @@ class SweepSettings(SettingsBase):
     """What the sweep measures (``--batch`` and ``--chunk`` only say how)."""
 
     preset: str = "paper"
-    cells_per_d: int = 24
+    cells_per_d: int = paper.CELLS_PER_D
     re: float | None = None
     domain: tuple[float, ...] | None = None  # (length, height) in D
     immersion: str | None = None
     dt: float | None = None  # None: experiments.cli.default_dt
     projections: int | None = None  # None: the FlowConfig default
     n: int = 13
-    eps_max: float = 5.0
+    eps_max: float = paper.EPS_MAX
     # A zoomed sweep: n points over each range instead of [-eps_max, eps_max].
     eps1_range: tuple[float, float] | None = None
     eps2_range: tuple[float, float] | None = None
-    t_start: float = 80.0
-    t_settle: float = 5.0
+    t_start: float = paper.T_START
+    t_settle: float = paper.T_SETTLE
     t_average: float = 10.0
 
     def check(self) -> None:
@@ -131,7 +128,7 @@ class SweepSettings(SettingsBase):
             changes["projections"] = self.projections
         # the learning commands' step (a whole number per control interval), so
         # that their flow is this sweep's and they find it as their reference
-        return cli.build_flow(FLOWS[self.preset], changes, interval=cli.ACTION_INTERVAL)
+        return cli.build_flow(FLOWS[self.preset], changes, interval=paper.ACTION_DT)
 
     def window_steps(self, dt: float) -> tuple[int, int]:
         """``(n_settle, n_average)`` solver steps; the start and the average refused
@@ -304,7 +301,8 @@ def make_batch_runner(config, n_settle: int, n_average: int, chunk: int):
 
 
 def summarise(
-    rows: list[dict], eps_max: float, d_ratio: float = 0.125, c_f: float = C_F_TANK
+    rows: list[dict], eps_max: float, d_ratio: float = paper.D_RATIO,
+    c_f: float = paper.TANK_C_F
 ) -> dict:
     """Cd0, the best static point and the eta curve along eps1 = -eps2 (eps2 >= 0),
     with eta = (Cd0 - Cd) - C_f (pi d / D)(|eps1|^3 + |eps2|^3) (Fan et al. 2020)."""
@@ -405,7 +403,7 @@ def build_parser():
     g.add_argument(
         "--eps-max",
         type=float,
-        default=5.0,
+        default=paper.EPS_MAX,
         help=f"the grid spans [-eps_max, eps_max]^2 (<= {EPS_LIMIT:g})",
     )
     for axis in (1, 2):

@@ -48,14 +48,14 @@ from experiments.flow_records import (
     write_trace,
 )
 from experiments.settings import SettingsBase, SettingsError, require
-from jaxflow import validate
+from jaxflow import paper, validate
 from jaxflow.envs.cylinders import CASES, REWARD_PARAMS
 
 COMMAND = "experiments.tank_drag_reduction"
 TASKS = ("drag", "power")
 REFERENCES = ("paper", "surrogate")
 #: The paper's tank results (Fan et al., Sec. 4): Cd0 at rest, best static Cd*.
-PAPER_TANK = {"cd0": 1.171, "cd_star": 0.72}
+PAPER_TANK = {"cd0": paper.TANK_CD0, "cd_star": paper.TANK_CD_STAR}
 #: The late window starts this long after control goes live (tank seconds): about
 #: five response times of the wake, as t >= t_start + 5 D/U does in simulation.
 LATE_S = 5.0
@@ -87,15 +87,15 @@ class TankSettings(SettingsBase):
     seeds: int = 1
     seed: int = 0
     eval_every: int | None = None
-    updates: int = 1000
-    learning_rate: float = 1e-4
-    batch_size: int = 512
-    hidden: tuple[int, ...] = (256, 256)
+    updates: int = paper.UPDATES_PER_EPISODE
+    learning_rate: float = paper.LEARNING_RATE
+    batch_size: int = paper.BATCH_SIZE
+    hidden: tuple[int, ...] = paper.HIDDEN
     explore_std: float | None = None
-    gamma: float = 0.99
-    tau: float = 0.005
-    target_noise: float = 0.2
-    noise_clip: float = 0.5
+    gamma: float = paper.GAMMA
+    tau: float = paper.TAU
+    target_noise: float = paper.TARGET_NOISE
+    noise_clip: float = paper.NOISE_CLIP
     cd0: float | None = None
     reference: str = "paper"
 

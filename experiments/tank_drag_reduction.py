@@ -35,6 +35,7 @@ import sys
 
 from experiments import cli, runs
 from experiments.settings import SettingsError
+from jaxflow import paper
 from jaxflow.envs.cylinders import CASES
 from jaxflow.tank import rpc
 
@@ -81,11 +82,15 @@ def add_learning_arguments(
                    metavar="K",
                    help="a deterministic tow after every K-th episode and the last "
                    "(default: none)")
-    g.add_argument("--updates", type=cli.positive_int, default=1000,
+    g.add_argument("--updates", type=cli.positive_int,
+                   default=paper.UPDATES_PER_EPISODE,
                    help="critic updates per episode (while the carriage returns)")
-    g.add_argument("--lr", type=float, default=1e-4, help="learning rate")
-    g.add_argument("--batch", type=cli.positive_int, default=512, help="batch size")
-    g.add_argument("--hidden", type=cli.positive_int, nargs="+", default=[256, 256],
+    g.add_argument("--lr", type=float, default=paper.LEARNING_RATE,
+                   help="learning rate")
+    g.add_argument("--batch", type=cli.positive_int, default=paper.BATCH_SIZE,
+                   help="batch size")
+    g.add_argument("--hidden", type=cli.positive_int, nargs="+",
+                   default=list(paper.HIDDEN),
                    metavar="WIDTH", help="hidden layer widths")
     if explore:
         g.add_argument(

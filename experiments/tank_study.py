@@ -35,6 +35,7 @@ import numpy as np
 
 from experiments import cli, runs
 from experiments.settings import SettingsBase
+from jaxflow import paper
 from jaxflow.envs.cylinders import CASES
 
 COMMAND = "experiments.tank_study"
@@ -55,10 +56,10 @@ class TankStudySettings(SettingsBase):
     seeds: int = 5
     seed: int = 0
     eval_every: int | None = None
-    updates: int = 1000
-    learning_rate: float = 1e-4
-    batch_size: int = 512
-    hidden: tuple[int, ...] = (256, 256)
+    updates: int = paper.UPDATES_PER_EPISODE
+    learning_rate: float = paper.LEARNING_RATE
+    batch_size: int = paper.BATCH_SIZE
+    hidden: tuple[int, ...] = paper.HIDDEN
     reference: str = "surrogate"
 
     def check(self) -> None:

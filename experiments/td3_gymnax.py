@@ -48,13 +48,18 @@ import numpy as np
 
 from experiments import cli, runs
 from experiments.settings import SettingsBase, SettingsError, require
-from jaxflow import validate
+from jaxflow import paper, validate
 
 COMMAND = "experiments.td3_gymnax"
 PROTOCOLS = {
     # protocol: (learning rate, batch, updates per episode or None = one per step)
     "online": {"lr": 3e-4, "batch": 256, "warmup_episodes": 5, "updates": None},
-    "episodic": {"lr": 1e-4, "batch": 512, "warmup_episodes": 0, "updates": 1000},
+    "episodic": {
+        "lr": paper.LEARNING_RATE,
+        "batch": paper.BATCH_SIZE,
+        "warmup_episodes": 0,
+        "updates": paper.UPDATES_PER_EPISODE,
+    },
 }
 #: The gymnax 1.0 environments with a box action space (TD3 acts in a box; the
 #: others, CartPole, MinAtar, bsuite, ..., have discrete actions).
@@ -81,14 +86,14 @@ class GymnaxSettings(SettingsBase):
     episodes: int = 50
     lr: float | None = None
     batch: int | None = None
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = paper.HIDDEN
     warmup_episodes: int | None = None
     updates: int | None = None
-    gamma: float = 0.99
-    tau: float = 0.005
-    explore_std: float = 0.1
-    target_noise: float = 0.2
-    noise_clip: float = 0.5
+    gamma: float = paper.GAMMA
+    tau: float = paper.TAU
+    explore_std: float = paper.EXPLORE_STD
+    target_noise: float = paper.TARGET_NOISE
+    noise_clip: float = paper.NOISE_CLIP
     capacity: int | None = None
     eval_every: int = 5
     eval_episodes: int = 10
@@ -177,22 +182,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learning rate (default: 3e-4 online, 1e-4 episodic)")
     g.add_argument("--batch", type=count, default=None,
                    help="batch per update (default: 256 online, 512 episodic)")
-    g.add_argument("--hidden", type=cli.positive_int, nargs="+", default=[256, 256],
+    g.add_argument("--hidden", type=cli.positive_int, nargs="+",
+                   default=list(paper.HIDDEN),
                    metavar="WIDTH", help="hidden layer widths")
     g.add_argument("--warmup-episodes", type=cli.nonnegative_int, default=None,
                    help="random-action episodes first (default: 5 online, 0 "
                    "episodic)")
     g.add_argument("--updates", type=count, default=None,
                    help="episodic: critic updates per episode (default 1000)")
-    g.add_argument("--gamma", type=cli.number(0, low_open=False, high=1), default=0.99,
+    g.add_argument("--gamma", type=cli.number(0, low_open=False, high=1),
+                   default=paper.GAMMA,
                    help="discount factor")
-    g.add_argument("--tau", type=cli.number(0, low_open=True, high=1), default=0.005,
+    g.add_argument("--tau", type=cli.number(0, low_open=True, high=1),
+                   default=paper.TAU,
                    help="target network step")
-    g.add_argument("--explore-std", type=cli.number(0, low_open=False), default=0.1,
+    g.add_argument("--explore-std", type=cli.number(0, low_open=False),
+                   default=paper.EXPLORE_STD,
                    help="std of the exploration noise")
-    g.add_argument("--target-noise", type=cli.number(0, low_open=False), default=0.2,
+    g.add_argument("--target-noise", type=cli.number(0, low_open=False),
+                   default=paper.TARGET_NOISE,
                    help="std of the target policy's smoothing noise")
-    g.add_argument("--noise-clip", type=cli.number(0, low_open=False), default=0.5,
+    g.add_argument("--noise-clip", type=cli.number(0, low_open=False),
+                   default=paper.NOISE_CLIP,
                    help="clip of the smoothing noise")
     g.add_argument("--capacity", type=count, default=None,
                    help="replay buffer size (default: every step of the run, <= 1e6)")

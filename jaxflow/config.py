@@ -1,7 +1,7 @@
 """Frozen, dimensionless flow configurations and the paper's presets.
 
 Units: D (main cylinder diameter), U (free stream), D/U. Facts from Fan et al. (2020),
-Table 1, and their published Lily-Pad client (see ``shared/DESIGN.md``):
+Table 1, and their published Lily-Pad client, whose numbers :mod:`jaxflow.paper` holds:
 24 cells per D, a 16 D x 8 D domain, main cylinder centred 4 D behind the inlet, control
 cylinders of d/D = 0.125 at +-60 degrees from the rear axis, Re 500, dt = 0.0075 D/U.
 The paper states a gap g/D = 0.025; the published code used g/D = 0.2.
@@ -17,6 +17,20 @@ import numpy as np
 from jaxflow import validate
 from jaxflow.bodies import IMMERSIONS, Circle, check_layout
 from jaxflow.grid import Grid
+from jaxflow.paper import (
+    ACTION_DT,
+    CELLS_PER_D,
+    CONTROL_ANGLE_DEG,
+    D_RATIO,
+    DT,
+    EPS_MAX,
+    GAP,
+    GAP_PUBLISHED,
+    HEIGHT,
+    INLET_TO_CENTRE,
+    LENGTH,
+    RE,
+)
 
 
 def _is_number(x) -> bool:
@@ -39,12 +53,12 @@ class FlowConfig:
     """
 
     bodies: tuple[Circle, ...]
-    cells_per_d: int = 24
-    length: float = 16.0
-    height: float = 8.0
-    re: float = 500.0
-    dt: float = 0.0075
-    max_rotation: float = 5.0
+    cells_per_d: int = CELLS_PER_D
+    length: float = LENGTH
+    height: float = HEIGHT
+    re: float = RE
+    dt: float = DT
+    max_rotation: float = EPS_MAX
     mask_width: float = 1.0  # smoothing half-width, in cells
     eta: float | None = None  # Brinkman permeability; None: the eta -> 0 limit
     # Body treatment (bodies.IMMERSIONS): "bdim", the blend with the kernel's first
@@ -203,14 +217,62 @@ class FlowConfig:
         return d
 
 
+#: Below the stability limit by this factor where the time step is scaled.
+DT_SAFETY = 0.8
+
+
+def _round_down(x: float, digits: int = 3) -> float:
+    """``x`` rounded down to ``digits`` significant digits (0.019748 -> 0.0197)."""
+    q = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return round(math.floor(x / q * (1 + 1e-12)) * q, 12)
+
+
+def default_dt(make, changes: dict, *, interval: float | None = None) -> float:
+    """The time step of a flow built without one.
+
+    At the paper's 24 cells per D the paper's 0.0075 D/U (Fan et al., Table 1; where
+    it is stable: not with rotation rates above 5). Elsewhere the paper's step
+    scaled with the cell, ``0.0075 * 24 / n``, but at most ``DT_SAFETY`` times the
+    stability limit of that flow (its resolution, Re and largest rotation rate;
+    :attr:`FlowConfig.max_stable_dt`); then, with ``interval`` (a control interval
+    in D/U), shortened to ``interval / k`` for the smallest whole ``k``, else rounded
+    down to three significant digits (0.0197 at 8 cells per D with |eps| <= 5,
+    0.00475 at 32). ``make(**changes)`` builds the flow (``changes`` holds
+    ``cells_per_d``); a flow it refuses raises its ``ValueError``.
+    """
+    n = int(changes.get("cells_per_d", CELLS_PER_D))
+    limit = make(**{**changes, "dt": 1e-9}).max_stable_dt
+    if n == CELLS_PER_D and DT <= limit:
+        return DT
+    raw = min(DT * CELLS_PER_D / n, DT_SAFETY * limit)
+    if interval is not None:
+        return interval / math.ceil(interval / raw - 1e-9)
+    return _round_down(raw)
+
+
+def steps_per_interval(dt: float, interval: float = ACTION_DT) -> int:
+    """Whole solver steps in one control interval (16 of 0.0075 D/U in the paper's
+    0.12); a ``dt`` that does not divide it is a ``ValueError`` naming one that
+    does."""
+    steps = interval / dt
+    if abs(steps - round(steps)) > 1e-6 * steps:
+        k = max(1, round(steps))
+        raise ValueError(
+            f"dt = {dt:g}: the control interval of {interval:g} D/U (the paper's) is "
+            f"{steps:.3f} steps of it, not a whole number; give dt = {interval:g}/k, "
+            f"e.g. {interval / k:.6g}"
+        )
+    return round(steps)
+
+
 def three_cylinders(
     gap: float,
     *,
-    x0: float = 4.0,
+    x0: float = INLET_TO_CENTRE,
     y0: float | None = None,
-    height: float = 8.0,
-    small: float = 0.125,
-    angle_deg: float = 60.0,
+    height: float = HEIGHT,
+    small: float = D_RATIO,
+    angle_deg: float = CONTROL_ANGLE_DEG,
 ):
     """The main cylinder (D = 1) and two control cylinders behind it (Fan et al.,
     Fig. 1).
@@ -236,17 +298,17 @@ def three_cylinders(
 
 def paper(**changes) -> FlowConfig:
     """Table 1 of Fan et al. (2020): g/D = 0.025."""
-    cfg = dict(length=16.0, height=8.0)
+    cfg = dict(length=LENGTH, height=HEIGHT)
     cfg.update(changes)
-    bodies = three_cylinders(0.025, height=cfg["height"])
+    bodies = three_cylinders(GAP, height=cfg["height"])
     return FlowConfig(bodies=bodies, name="paper", **cfg)
 
 
 def published_code(**changes) -> FlowConfig:
     """The paper's published Lily-Pad client: g/D = 0.2 (centre distance 0.7625 D)."""
-    cfg = dict(length=16.0, height=8.0)
+    cfg = dict(length=LENGTH, height=HEIGHT)
     cfg.update(changes)
-    bodies = three_cylinders(0.2, height=cfg["height"])
+    bodies = three_cylinders(GAP_PUBLISHED, height=cfg["height"])
     return FlowConfig(bodies=bodies, name="published_code", **cfg)
 
 

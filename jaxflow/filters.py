@@ -20,14 +20,16 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from jaxflow import paper
+
 
 class KalmanParams(NamedTuple):
     """Traced constants (vmappable). ``enabled = 0`` passes the measurement through."""
 
-    q: float = 0.25
-    r: float = 11.0
-    x0: float = 0.0
-    p0: float = 1.0
+    q: float = paper.KALMAN_Q
+    r: float = paper.KALMAN_R
+    x0: float = paper.KALMAN_X0
+    p0: float = paper.KALMAN_P0
     enabled: float = 1.0
     # 1: the estimate starts at the episode's first measurement instead of x0 (the
     # published code's x0 = 0 makes the filter lag from zero at every episode start)
@@ -64,7 +66,7 @@ def update(state: KalmanState, z, params: KalmanParams):
     return new, out
 
 
-def steady_gain(q: float = 0.25, r: float = 11.0) -> float:
+def steady_gain(q: float = paper.KALMAN_Q, r: float = paper.KALMAN_R) -> float:
     """The gain the filter converges to (the positive root of the Riccati equation)."""
     m = 0.5 * (q + (q * q + 4 * q * r) ** 0.5)
     return m / (m + r)

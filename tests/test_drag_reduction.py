@@ -210,6 +210,30 @@ def test_kill_9_then_resume_continues_bit_for_bit(cache, tmp_path):
                 np.testing.assert_array_equal(a[k], b[k])
 
 
+#: A fixed-seed main job's metrics.csv as the code wrote it before the experiments
+#: layer was rebuilt (wall times left out): the move must not change a number.
+REFERENCE_METRICS = ROOT / "tests" / "data" / "main_job_small_metrics.csv"
+
+
+def test_a_fixed_seed_main_job_gives_the_committed_metrics(cache, tmp_path):
+    run_dir = tmp_path / "run"
+    argv = [*SMALL, "--episodes", "3", "--seeds", "2", "--eval-every", "2",
+            "--seed", "3", "--run-dir", str(run_dir)]
+    assert drag_reduction.main(argv) == 0
+    with REFERENCE_METRICS.open() as f:
+        expected = list(csv.DictReader(f))
+    with (run_dir / "metrics.csv").open() as f:
+        got = list(csv.DictReader(f))
+    assert len(got) == len(expected) == 6
+    for want, have in zip(expected, got, strict=True):
+        assert (have["episode"], have["seed"]) == (want["episode"], want["seed"])
+        for key, value in want.items():
+            np.testing.assert_allclose(
+                float(have[key]), float(value), rtol=1e-5, atol=1e-6,
+                err_msg=f"episode {want['episode']} seed {want['seed']} {key}",
+            )
+
+
 def test_resume_refuses_other_settings_naming_the_field(cache, tmp_path, capsys):
     run_dir = tmp_path / "r"
     drag_reduction.main([*SMALL, "--episodes", "1", "--run-dir", str(run_dir)])

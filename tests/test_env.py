@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from flows import tiny_three
 
+from jaxflow import paper
 from jaxflow.envs.cylinders import (
     CylinderTask,
     EnvParams,
     check_info,
     make_cylinder_env,
     reward,
-    skin_friction_coefficient,
     uncontrolled_mean_cd,
 )
 from jaxflow.envs.wrappers import KalmanFilterObservation
@@ -174,14 +174,14 @@ def test_rewards_against_hand_computed_values(cd, cl, eps, params, expected):
 def test_skin_friction_follows_the_reynolds_number(env):
     # Fan et al.: C_f = 0.027 / Re_d^(1/7) = 0.0097 at the tank's Re_d = 1270; the
     # simulation's Re_D = 500 (Re_d = 62.5) gives 0.0150.
-    assert skin_friction_coefficient(1270.0) == pytest.approx(0.0097, abs=5e-5)
-    assert skin_friction_coefficient(62.5) == pytest.approx(0.0150, abs=5e-5)
+    assert paper.skin_friction_coefficient(1270.0) == pytest.approx(0.0097, abs=5e-5)
+    assert paper.skin_friction_coefficient(62.5) == pytest.approx(0.0150, abs=5e-5)
     assert EnvParams().c_f == pytest.approx(0.0097, abs=5e-5)
     # The tiny flow runs at Re_D = 100 with d/D = 0.125: Re_d = 12.5.
     assert env.default_params.c_f == pytest.approx(0.027 / 12.5 ** (1 / 7), rel=1e-9)
     assert env.default_params.d_ratio == pytest.approx(0.125)
     with pytest.raises(ValueError, match="Re_d"):
-        skin_friction_coefficient(0.0)
+        paper.skin_friction_coefficient(0.0)
 
 
 def test_uncontrolled_mean_cd_matches_a_zero_action_rollout(env):

@@ -14,7 +14,6 @@ from runhelp import forbid
 
 from experiments import gradient_control, runs
 from experiments.gradient_policy import (
-    ACTION_DT,
     PolicySettings,
     StaticSettings,
     TD3Run,
@@ -24,6 +23,7 @@ from experiments.gradient_policy import (
     td3_comparison,
 )
 from experiments.settings import SettingsError
+from jaxflow import paper
 
 TINY = ["--cells-per-d", "8", "--t-start", "1"]
 STATIC = ["static", *TINY, "--t-settle", "0.1", "--t-average", "0.2", "--no-progress"]
@@ -90,7 +90,7 @@ def test_default_time_step_follows_the_resolution():
         s = PolicySettings(cells_per_d=n)
         flow = s.flow()
         assert flow.dt <= 0.8 * flow.max_stable_dt + 1e-12
-        assert s.steps_per_action * flow.dt == pytest.approx(ACTION_DT)
+        assert s.steps_per_action * flow.dt == pytest.approx(paper.ACTION_DT)
     assert PolicySettings(cells_per_d=8).flow().dt == pytest.approx(0.12 / 7)
     # The static descent's flow is the static sweep's (no control interval).
     assert StaticSettings(cells_per_d=8).flow().dt == pytest.approx(0.12 / 7)

@@ -17,8 +17,7 @@ import pytest
 
 from agents import checkpoint
 from agents.tank_agent import Refused, ServeConfig, TankAgent
-from jaxflow import filters
-from jaxflow.envs.cylinders import TANK_RE_D_SMALL, skin_friction_coefficient
+from jaxflow import filters, paper
 from jaxflow.tank import protocol
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,8 +105,8 @@ def test_drag_and_power_rewards(tmp_path):
     facts = protocol.TankFacts()
     assert (facts.eps_max, facts.d / facts.D) == (3.66, 0.125)
     eps = abs(a1) * 3.66
-    eta = (1.171 - 0.9) - skin_friction_coefficient(
-        TANK_RE_D_SMALL
+    eta = (1.171 - 0.9) - paper.skin_friction_coefficient(
+        paper.TANK_RE_SMALL
     ) * math.pi * 0.125 * 2 * eps**3
     np.testing.assert_allclose(r, [eta], rtol=1e-5)
     assert p.buffer.data.action.shape[1] == 1

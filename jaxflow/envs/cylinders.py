@@ -30,7 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxflow.config import FlowConfig, paper
+from jaxflow import config, paper
+from jaxflow.config import FlowConfig
 from jaxflow.solver import FlowState, make_step
 
 
@@ -38,10 +39,10 @@ from jaxflow.solver import FlowState, make_step
 class CylinderTask:
     """Shape-fixing settings of the task (static, hashable)."""
 
-    flow: FlowConfig = dataclasses.field(default_factory=paper)
-    steps_per_action: int = 16
-    t_start: float = 80.0
-    t_end: float = 130.0
+    flow: FlowConfig = dataclasses.field(default_factory=config.paper)
+    steps_per_action: int = paper.STEPS_PER_ACTION
+    t_start: float = paper.T_START
+    t_end: float = paper.T_END
     force: str = "total"  # "pressure": the published code's pressure-only forces
     obs_order: str = "cd_cl"  # "cl_cd": the order the published code sends
     one_action: bool = False  # power task: one action a, eps2 = a eps_max = -eps1
@@ -94,39 +95,27 @@ class CylinderTask:
         return dataclasses.replace(self, **changes)
 
 
-#: Reynolds number of the control cylinders in the paper's tank: Re_D 10,160 x d/D.
-TANK_RE_D_SMALL = 10_160 * 0.125
-
-
-def skin_friction_coefficient(re_small: float) -> float:
-    """``C_f = 0.027 / Re_d^(1/7)``, the turbulent flat-plate skin friction that Fan et
-    al. (2020, eq. for eta) use for the control cylinders' spin power, at the control
-    cylinders' Reynolds number ``Re_d = Re_D d / D``.
-
-    The paper's 0.0097 is this at the tank's Re_d = 1270; at the simulation's Re_D 500
-    (Re_d 62.5) the same formula gives 0.0150.
-    """
-    re_small = float(re_small)
-    if not (math.isfinite(re_small) and re_small > 0):
-        raise ValueError(f"Re_d must be positive and finite, got {re_small!r}")
-    return 0.027 / re_small ** (1.0 / 7.0)
+# the tank side reads these until it imports them from jaxflow.paper
+TANK_RE_D_SMALL = paper.TANK_RE_SMALL
+skin_friction_coefficient = paper.skin_friction_coefficient
 
 
 class _EnvParams(NamedTuple):
     """Traced parameters of the task (each can be vmapped or differentiated).
 
     ``c_f`` defaults to the tank's value; ``CylinderEnv.default_params`` sets it from
-    the flow's Reynolds number (:func:`skin_friction_coefficient`). ``cd0`` is the
-    uncontrolled mean drag in eta; 0 (the default) is the published code's reward,
-    which drops it: set it to :func:`uncontrolled_mean_cd` for the paper's eta.
+    the flow's Reynolds number (:func:`jaxflow.paper.skin_friction_coefficient`).
+    ``cd0`` is the uncontrolled mean drag in eta; 0 (the default) is the published
+    code's reward, which drops it: set it to :func:`uncontrolled_mean_cd` for the
+    paper's eta.
     """
 
-    eps_max: float = 5.0
-    cl_weight: float = 0.1
+    eps_max: float = paper.EPS_MAX
+    cl_weight: float = paper.CL_WEIGHT
     power_weight: float = 0.0
     cd0: float = 0.0
-    c_f: float = skin_friction_coefficient(TANK_RE_D_SMALL)
-    d_ratio: float = 0.125
+    c_f: float = paper.skin_friction_coefficient(paper.TANK_RE_SMALL)
+    d_ratio: float = paper.D_RATIO
     obs_noise: float = 0.0  # std of Gaussian sensor noise added to (Cd, Cl)
 
 
@@ -213,8 +202,8 @@ class CylinderEnv:
         flow = self.task.flow
         d_ratio = flow.bodies[1].d / flow.bodies[0].d
         return EnvParams(
-            eps_max=min(5.0, flow.max_rotation),
-            c_f=skin_friction_coefficient(flow.re * d_ratio),
+            eps_max=min(paper.EPS_MAX, flow.max_rotation),
+            c_f=paper.skin_friction_coefficient(flow.re * d_ratio),
             d_ratio=d_ratio,
         )
 
@@ -330,7 +319,7 @@ CASES = {
 #: weight (1: eta), as ``EnvParams`` fields.
 REWARD_PARAMS = {
     "drag": {"cl_weight": 0.0, "power_weight": 0.0},
-    "drag-lift": {"cl_weight": 0.1, "power_weight": 0.0},
+    "drag-lift": {"cl_weight": paper.CL_WEIGHT, "power_weight": 0.0},
     "power": {"cl_weight": 0.0, "power_weight": 1.0},
 }
 #: The three-cylinder flow presets (``jaxflow.config.PRESETS`` less the single

@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 
+from jaxflow import paper
 from jaxflow.tank import rpc
 from jaxflow.tank.calibration import load_calibration
 from jaxflow.tank.cfd import CFD_PRESETS, MIN_CELLS_PER_D, CfdBackend
@@ -138,7 +139,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--cells-per-d",
         type=int,
-        default=24,
+        default=paper.CELLS_PER_D,
         metavar="N",
         help=f"grid resolution of the cfd backend (>= {MIN_CELLS_PER_D})",
     )
@@ -169,7 +170,10 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="6x6 calibration matrix file (default: the example one)",
     )
-    a.add_argument("--updates", type=int, default=1000, help="train(N) per episode")
+    a.add_argument(
+        "--updates", type=int, default=paper.UPDATES_PER_EPISODE,
+        help="train(N) per episode",
+    )
     a.add_argument(
         "--eval-every",
         type=int,

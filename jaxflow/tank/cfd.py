@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from jaxflow import paper
 from jaxflow.tank.protocol import TankFacts
 from jaxflow.tank.surrogate import DEFAULT_NOISE_STD
 
@@ -39,7 +40,7 @@ class CfdBackend:
         *,
         noise_std: float = DEFAULT_NOISE_STD,
         preset: str = "paper",
-        cells_per_d: int = 24,
+        cells_per_d: int = paper.CELLS_PER_D,
     ):
         import jax
         import jax.numpy as jnp

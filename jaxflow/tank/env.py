@@ -54,13 +54,12 @@ import numpy as np
 from jax.custom_batching import custom_vmap
 from jax.experimental import io_callback
 
+from jaxflow import paper
 from jaxflow.envs.cylinders import (
-    TANK_RE_D_SMALL,
     Box,
     EnvParams,
     reward,
     sanitise_action,
-    skin_friction_coefficient,
 )
 from jaxflow.tank import protocol, rpc
 
@@ -220,7 +219,9 @@ class TankEnv:
         f = self.facts
         d_ratio = float(f["d"]) / float(f["D"])
         re_small = float(f["U"]) * float(f["d"]) / 1.0e-6  # water, nu = 1e-6 m^2/s
-        c_f = skin_friction_coefficient(re_small if re_small > 0 else TANK_RE_D_SMALL)
+        c_f = paper.skin_friction_coefficient(
+            re_small if re_small > 0 else paper.TANK_RE_SMALL
+        )
         return EnvParams(eps_max=float(f["eps_max"]), c_f=c_f, d_ratio=d_ratio)
 
     @property

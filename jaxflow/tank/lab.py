@@ -18,6 +18,7 @@ import xmlrpc.client
 
 import numpy as np
 
+from jaxflow import paper
 from jaxflow.tank import rpc
 from jaxflow.tank.calibration import coefficients_to_volts, example_calibration
 from jaxflow.tank.emulator import EventLog
@@ -101,7 +102,7 @@ def drive_agent(
     *,
     mode: str = "voltage",
     calibration: np.ndarray | None = None,
-    updates: int = 1000,
+    updates: int = paper.UPDATES_PER_EPISODE,
     eval_every: int = 0,
     speedup: float = 1.0,
     lockstep: bool = False,

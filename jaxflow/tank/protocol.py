@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxflow import paper
+
 #: Fault codes (XML-RPC ``faultCode``) of the tank link.
 BAD_ARGUMENT = 1  # a malformed, out-of-range or non-finite argument
 WRONG_STATE = 2  # a call in the wrong state (names the state)
@@ -60,7 +62,7 @@ class TankFacts:
     protocol: str = "T1"
     control_hz: float = 10.0
     daq_hz: float = 1000.0
-    eps_max: float = 3.66
+    eps_max: float = paper.TANK_EPS_MAX
     rho: float = 1000.0
     U: float = 0.2
     D: float = 0.0508

@@ -52,17 +52,16 @@ import math
 
 import numpy as np
 
+from jaxflow import paper
 from jaxflow.tank.protocol import TankFacts, is_real
 
-#: Static map (module docstring): drag at rest, its fall toward the drag optimum, its
-#: rise toward the opposite corner, the cost of co-rotation, and the lift slope.
-CD0 = 1.171
+#: Static map (module docstring) about the drag at rest (``paper.TANK_CD0``): its fall
+#: toward the drag optimum, its rise toward the opposite corner, the cost of
+#: co-rotation, and the lift slope.
 CD_FALL = 0.451  # 1.171 - 0.72
 CD_RISE = 0.529  # 1.70 - 1.171
 CD_COROTATION = 0.10
-#: C_f = 0.027 / Re_d^(1/7) at the tank's Re_d ~ 1270, as the paper rounds it (Fan et
-#: al. 2020, §3.2); the rig's eps_max and d/D (protocol.TankFacts).
-TANK_C_F = 0.0097
+#: The rig's eps_max and d/D (protocol.TankFacts).
 TANK_EPS_MAX = TankFacts.eps_max
 TANK_D_RATIO = TankFacts.d / TankFacts.D  # 1/8
 #: g(u) = G1 u + G2 u^2 + G3 u^3 (u >= 0): G1 the first-order fall from rest; G2, G3
@@ -70,7 +69,8 @@ TANK_D_RATIO = TankFacts.d / TankFacts.D  # 1/8
 #: eps_max and d/D (module docstring).
 G1 = 0.5
 G3 = (
-    1.92 * 2 * TANK_C_F * math.pi * TANK_D_RATIO * TANK_EPS_MAX**3 / CD_FALL - 1.46
+    1.92 * 2 * paper.TANK_C_F * math.pi * TANK_D_RATIO * TANK_EPS_MAX**3 / CD_FALL
+    - 1.46
 ) / 0.32 + 0.5
 G2 = 1.0 - G1 - G3
 CL_SLOPE = 0.8
@@ -115,14 +115,14 @@ def static_coefficients(x1, x2) -> tuple[np.ndarray, np.ndarray]:
     fall = CD_FALL * u * (G1 + u * (G2 + u * G3))
     # u < 0: the same slope at rest, then up to 1.70 at u = -1.
     rise = -CD_FALL * G1 * u + (CD_RISE - CD_FALL * G1) * u**2
-    cd = CD0 + np.where(u >= 0, -fall, rise) + CD_COROTATION * v**2
+    cd = paper.TANK_CD0 + np.where(u >= 0, -fall, rise) + CD_COROTATION * v**2
     cl = CL_SLOPE * v
     return cd, cl
 
 
 def static_eta(
     s,
-    c_f: float = TANK_C_F,
+    c_f: float = paper.TANK_C_F,
     *,
     eps_max: float = TANK_EPS_MAX,
     d_ratio: float = TANK_D_RATIO,
@@ -137,11 +137,11 @@ def static_eta(
     s = _check_unit_box("s", s)
     cd, _ = static_coefficients(-s, s)
     eps = np.abs(s) * eps_max
-    return (CD0 - cd) - c_f * math.pi * d_ratio * 2.0 * eps**3
+    return (paper.TANK_CD0 - cd) - c_f * math.pi * d_ratio * 2.0 * eps**3
 
 
 def best_static_eta(
-    c_f: float = TANK_C_F,
+    c_f: float = paper.TANK_C_F,
     *,
     eps_max: float = TANK_EPS_MAX,
     d_ratio: float = TANK_D_RATIO,
