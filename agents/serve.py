@@ -3,7 +3,7 @@
 Fan et al. (arXiv 2003.03419, Sec. 4) ran TD3 on a towing tank whose lab program
 called the agent over XML-RPC: at every control tick (10 Hz) the lab sends the
 measured forces and applies the rotation rates it gets back; after each tow it asks
-the agent to train while the carriage returns. ``../shared/TANK_PROTOCOL.md``
+the agent to train while the carriage returns. ``docs/tank_protocol.md``
 ("Protocol A") fixes the method names and payloads so that a client written for the
 paper's published server works unchanged:
 
@@ -563,8 +563,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replay buffer size")
     p.add_argument("--verbose", action="store_true", help="log every step")
     # The voltage mode's 0.5 rho U^2 D L: the published server divided by a 2 in
-    # cylinder of 20 in span (L/D = 10); the defaults are DESIGN.md's tank (L = 9 D).
-    r = p.add_argument_group("the rig (voltage mode; default DESIGN.md's tank)")
+    # cylinder of 20 in span (L/D = 10); the defaults are the paper's tank (Table 1).
+    r = p.add_argument_group("the rig (voltage mode; default the paper's tank)")
     for name, unit in (("rho", "kg/m^3"), ("speed", "m/s, the towing speed U"),
                        ("diameter", "m, the main cylinder's D"),
                        ("span", "m, the submerged length L")):
@@ -599,7 +599,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
 
 
 def facts_from_args(args):
-    """The rig's facts for the voltage mode: DESIGN.md's tank, with ``--rho``,
+    """The rig's facts for the voltage mode: the paper's tank, with ``--rho``,
     ``--speed``, ``--diameter`` and ``--span`` where given (ValueError if bad)."""
     given = {"rho": args.rho, "U": args.speed, "D": args.diameter, "L": args.span}
     facts = protocol.TankFacts()

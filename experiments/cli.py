@@ -210,7 +210,7 @@ def add_run_arguments(
 
 def add_hidden_argument(g) -> None:
     """``--hidden WIDTH ...``: the hidden widths of TD3's actor and critics (the
-    paper's 256, 256; DESIGN.md), one flag for every command that builds TD3."""
+    paper's 256, 256, Fan et al. §2.3), one flag for every command that builds TD3."""
     g.add_argument(
         "--hidden",
         type=positive_int,

@@ -12,7 +12,7 @@ actions at 10 Hz), 1000 critic updates while the carriage returns. ``--case`` pi
 the reward and the Kalman filter (I: -sgn(Cd) Cd^2 - 0.1 Cl^2, filtered; II: the same
 unfiltered; III: -sgn(Cd) Cd^2, filtered); ``--task power`` learns eta with one action
 eps2 = -eps1 and N(0, 0.01^2) exploration, Cd0 measured by a tow at zero rotation
-unless ``--cd0`` gives it. The tank speaks protocol T (../shared/TANK_PROTOCOL.md);
+unless ``--cd0`` gives it. The tank speaks protocol T (docs/tank_protocol.md);
 a tank with a token needs it: ``--token-file PATH`` (its first line) or
 JAXFLOW_TOKEN (``--token TOKEN`` works too, but every user of the machine sees it in
 ``ps``); the token is never stored, nor printed.

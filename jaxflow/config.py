@@ -1,10 +1,13 @@
 """Frozen, dimensionless flow configurations and the paper's presets.
 
 Units: D (main cylinder diameter), U (free stream), D/U. Facts from Fan et al. (2020),
-Table 1, and their published Lily-Pad client (see ``shared/DESIGN.md``):
-24 cells per D, a 16 D x 8 D domain, main cylinder centred 4 D behind the inlet, control
-cylinders of d/D = 0.125 at +-60 degrees from the rear axis, Re 500, dt = 0.0075 D/U.
-The paper states a gap g/D = 0.025; the published code used g/D = 0.2.
+Table 1 and §2.2 (the simulation model), and from their published Lily-Pad client (the
+RLFluidControl code the paper links in its summary): 24 cells per D, a 16 D x 8 D
+domain, control cylinders of d/D = 0.125 at +-60 degrees from the rear axis (theta =
+2 pi / 3 from the front stagnation point), Re 500, dt = 0.0075 D/U (§2.2); the main
+cylinder centred 4 D behind the inlet (the published client; the paper gives no
+position). The paper states a gap g/D = 0.025 (Table 1); the published code used
+g/D = 0.2.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Read Lily-Pad's restart snapshots (``.bdim``) into a :class:`FlowState`.
 
-Format (``shared/reference/README.md``): line 1 the time and line 2 the time step, both
-in grid units (cells / U); then one ``u, v, p`` line per cell of the ``(nx + 2) x
-(ny + 2)`` array with one ghost layer, x index slowest. Lily-Pad's MAC layout puts
+Format (as Lily-Pad writes them, e.g. the ``init.bdim`` restart file of the authors'
+published client): line 1 the time and line 2 the time step, both in grid units
+(cells / U); then one ``u, v, p`` line per cell of the ``(nx + 2) x (ny + 2)`` array
+with one ghost layer, x index slowest. Lily-Pad's MAC layout puts
 ``u[i, j]`` on the left face of cell ``(i, j)`` and ``v[i, j]`` on its bottom face, so
 with the ghosts dropped the faces line up with ``jaxflow.grid`` directly.
 """

@@ -1,4 +1,4 @@
-"""The towing tank's one home (Fan et al. 2020, §2; ``../shared/TANK_PROTOCOL.md``).
+"""The towing tank's one home (Fan et al. 2020, §2; ``docs/tank_protocol.md``).
 
 * :mod:`~jaxflow.tank.protocol`: fault codes, ``tank.info``'s facts, payload checks;
 * :mod:`~jaxflow.tank.rpc`: the hardened XML-RPC plumbing of both links;

@@ -49,7 +49,7 @@ def _parser() -> argparse.ArgumentParser:
         description=(
             "Emulate the paper's towing tank: serve protocol T (default), or drive\n"
             "a protocol A agent server as the lab client does (--drive-agent URL).\n"
-            "See shared/TANK_PROTOCOL.md.\n\n"
+            "See docs/tank_protocol.md.\n\n"
             "    python -m jaxflow.tank --port 8100 --speedup 20\n"
             "    python -m jaxflow.tank --lockstep \\\n"
             "        --drive-agent http://127.0.0.1:8000/ --episodes 3\n\n"

@@ -3,7 +3,7 @@
 Fan et al. (2020), Appendix: an ATI Gamma six-axis sensor read by the DAQ board; the
 published agent server converted its six channels with a 6x6 calibration matrix to
 pounds-force, then newtons, then coefficients with 0.5 rho U^2 D L, after taring at
-rest before each tow. Protocol A's payloads (``../shared/TANK_PROTOCOL.md``) carry such
+rest before each tow. Protocol A's payloads (``docs/tank_protocol.md``) carry such
 voltages; their decoding lives in ``jaxflow.tank.protocol`` (re-exported here) and
 this module adds the lab side's encoding (:func:`coefficients_to_volts`) and an
 example calibration.

@@ -3,7 +3,7 @@
 Fan et al. (2020), §2 and Fig. 2: one episode is one 40 s tow, the control cylinders
 held still for the first 4 s, then a state inquiry and an action decision at 10 Hz;
 the agent trains while the carriage returns during a two-minute pause. Protocol T of
-``../shared/TANK_PROTOCOL.md``: :class:`TankEmulator` is the lab program's state
+``docs/tank_protocol.md``: :class:`TankEmulator` is the lab program's state
 machine - idle, towing (still, then live), finished, returning, aborted - served by
 :func:`serve` (``python -m jaxflow.tank --port P``) as ``tank.info``,
 ``tank.start_episode``, ``tank.step``, ``tank.end_episode`` and ``tank.stop``. The
@@ -13,7 +13,7 @@ zeroes the motors if the agent falls silent for three control intervals while li
 One client per tow: ``tank.start_episode`` leases the tow (a random ``lease`` string
 beside ``episode``); a ``tank.step`` or ``tank.end_episode`` carrying another lease is
 refused with a WRONG_STATE fault naming the owner's episode, and one carrying none is
-served as the table of ``TANK_PROTOCOL.md`` has it. ``tank.stop`` is open to anyone.
+served as the table of docs/tank_protocol.md has it. ``tank.stop`` is open to anyone.
 
 The physics is :class:`jaxflow.tank.surrogate.TankSurrogate` by default, or the
 project's CFD environment (:class:`jaxflow.tank.cfd.CfdBackend`; slow, imports JAX).
@@ -80,7 +80,7 @@ class EventLog:
 
 
 class TankEmulator:
-    """The lab program's side of protocol T (``shared/TANK_PROTOCOL.md``), in-process.
+    """The lab program's side of protocol T (``docs/tank_protocol.md``), in-process.
 
     ``backend`` advances the physics one control interval at a time (``reset()``,
     ``advance(x1, x2) -> dict`` with ``cd``, ``cl`` and ``samples``); by default a
@@ -540,7 +540,7 @@ class TankEmulator:
             )
 
     def _check_owner(self, method: str, lease: str | None) -> None:
-        """One client per tow (TANK_PROTOCOL.md): a call without a lease is served as
+        """One client per tow (protocol T): a call without a lease is served as
         the table has it; one with a lease must carry this tow's. Call with the lock
         held, in a state with a tow (towing, finished, aborted)."""
         if lease is None:

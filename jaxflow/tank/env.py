@@ -4,7 +4,7 @@ Fan et al. (arXiv 2003.03419, Sec. 4) train TD3 on a real tank: a 40 s tow at
 U = 0.2 m/s whose first 4 s hold the cylinders still, 10 Hz control, forces from a
 1000 Hz sensor averaged over each control interval, then a reset pause while the
 carriage returns. Here the tank (a lab's program, or ``jaxflow.tank``)
-is an XML-RPC server speaking protocol T of ``../shared/TANK_PROTOCOL.md``, and
+is an XML-RPC server speaking protocol T of ``docs/tank_protocol.md``, and
 :class:`TankEnv` is a gymnax-style environment whose ``reset`` and ``step`` reach it
 through ``jax.experimental.io_callback`` (ordered), so the trainer's jitted acting
 code (``agents.trainer``) drives the tank as it drives the simulation.

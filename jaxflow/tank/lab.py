@@ -3,7 +3,7 @@
 Fan et al. (2020), §2: the lab's program called the agent over XML-RPC at every
 control tick with the measured forces, and applied the rotation rates it got back.
 :func:`drive_agent` plays that program against any server speaking protocol A of
-``../shared/TANK_PROTOCOL.md`` (``agents.serve``, or the published one), with the
+``docs/tank_protocol.md`` (``agents.serve``, or the published one), with the
 surrogate tank's physics; ``python -m jaxflow.tank --drive-agent URL`` runs it.
 Unlike the published client, a fault or a malformed reply stops the run with an
 :class:`AgentError` instead of silently applying zero rotation.

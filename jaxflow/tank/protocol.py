@@ -1,6 +1,6 @@
 """The tank link's protocols, written once for both servers and both clients.
 
-``../shared/TANK_PROTOCOL.md`` fixes two XML-RPC links (Fan et al. 2020, §2): protocol
+``docs/tank_protocol.md`` describes two XML-RPC links (Fan et al. 2020, §2): protocol
 T, where the tank (or ``jaxflow.tank.emulator``) serves and the trainer's environment
 (``jaxflow.tank.env``) calls, and protocol A, where the agent (``agents.serve``) serves
 and the lab's client (``jaxflow.tank.lab``, or the lab's own program) calls. This
@@ -25,7 +25,7 @@ BAD_ARGUMENT = 1  # a malformed, out-of-range or non-finite argument
 WRONG_STATE = 2  # a call in the wrong state (names the state)
 ABORTED = 3  # the tow was aborted (watchdog, emergency stop)
 INTERNAL = 4  # the server failed; the message says how
-#: Protocol T: the fields of ``tank.info``'s struct (TANK_PROTOCOL.md); all but
+#: Protocol T: the fields of ``tank.info``'s struct (docs/tank_protocol.md); all but
 #: ``protocol`` (the string "T1") are doubles.
 TANK_INFO_FIELDS = (
     "protocol",
@@ -50,7 +50,7 @@ def is_real(x) -> bool:
 @dataclasses.dataclass(frozen=True)
 class TankFacts:
     """Static facts of the rig (Fan et al. 2020, §2 and Appendix); ``info()`` is what
-    protocol T's ``tank.info`` returns (``shared/TANK_PROTOCOL.md``).
+    protocol T's ``tank.info`` returns (``docs/tank_protocol.md``).
 
     Units are SI: Hz, m/s, m, kg/m^3, s. ``tow_s`` is the whole tow, the still part
     included; ``reset_s`` is the pause while the carriage returns (not one of
@@ -154,7 +154,7 @@ class TankFacts:
 
 
 # -- protocol T payloads --------------------------------------------------------------
-# What protocol T's calls carry (``shared/TANK_PROTOCOL.md``), checked here once: the
+# What protocol T's calls carry (``docs/tank_protocol.md``), checked here once: the
 # tank (``jaxflow.tank.emulator``) checks what it is sent, the agent's environment
 # (``jaxflow.tank.env``) what it is answered.
 
@@ -163,7 +163,7 @@ TANK_STEP_FIELDS = ("t", "cd", "cl", "live", "done")
 
 
 class PayloadError(ValueError):
-    """A payload of either protocol that breaks ``TANK_PROTOCOL.md``; the message
+    """A payload of either protocol that breaks ``docs/tank_protocol.md``; the message
     names the field and what was wrong. A server answers it with a BAD_ARGUMENT
     fault; a client treats a malformed reply as its server's failure."""
 
@@ -299,7 +299,7 @@ def check_info(info) -> dict:
 
 
 # -- protocol A payloads --------------------------------------------------------------
-# What protocol A's calls carry (``shared/TANK_PROTOCOL.md``, "Encodings"), written once
+# What protocol A's calls carry (``docs/tank_protocol.md``, "Encodings"), written once
 # for both ends: the agent server (``agents.serve``) decodes the lab's states and
 # voltages and encodes its actions here; the lab client (``jaxflow.tank.lab``, or a
 # lab's own program written for the published server) encodes states and decodes
@@ -514,7 +514,7 @@ def volts_to_coefficients(
     tare: np.ndarray | None = None,
 ) -> np.ndarray:
     """``(Cl, Cd)`` from one control interval of raw sensor volts, as the published
-    server computes them (``shared/TANK_PROTOCOL.md``, protocol A; Fan et al. 2020,
+    server computes them (``docs/tank_protocol.md``, protocol A; Fan et al. 2020,
     eq. 1).
 
     ``volts`` is flat and channel-major (six channels of n samples): each channel is

@@ -1,6 +1,6 @@
 """Hardened XML-RPC plumbing shared by the tank link's two protocols.
 
-Both directions of ``../shared/TANK_PROTOCOL.md`` speak XML-RPC over HTTP: protocol T
+Both directions of ``docs/tank_protocol.md`` speak XML-RPC over HTTP: protocol T
 (the tank, or ``jaxflow.tank``, serves; ``jaxflow.tank.env`` calls) and
 protocol A (``agents.serve`` serves; the lab's client calls). What both need, written
 once here:
@@ -223,7 +223,7 @@ def is_loopback(host: str) -> bool:
 
 
 def check_bind(host: str, token: str | None) -> None:
-    """Refuse a non-loopback bind without a shared token (TANK_PROTOCOL.md)."""
+    """Refuse a non-loopback bind without a shared token (docs/tank_protocol.md)."""
     if not is_loopback(host) and not token:
         raise ValueError(
             f"binding to {host!r} exposes the motors to the network: give a shared "
