@@ -1,10 +1,13 @@
 """Compare the ``published_code`` preset's developed wake with Lily-Pad's snapshot.
 
-    python -m experiments.lilypad_compare --json runs/lilypad.json
-    python -m experiments.lilypad_compare --t-settle 5 --t-average 20
+    python -m experiments.lilypad_compare --snapshot init.bdim --json runs/lilypad.json
+    python -m experiments.lilypad_compare --snapshot init.bdim --t-settle 5 \\
+        --t-average 20
 
-Reads the restart snapshot of the paper's published code (``shared/reference``,
-t = 100 D/U, g/D = 0.2, Re 500, 24 cells per D on 16 x 8 D), reports its pressure drag
+Reads the restart snapshot given by ``--snapshot PATH`` (required): the ``init.bdim``
+restart file that the authors' published Lily-Pad client ships (the RLFluidControl
+code the paper links; t = 100 D/U, g/D = 0.2, Re 500, 24 cells per D on 16 x 8 D,
+uncontrolled), a file the user fetches and names here. Reports its pressure drag
 as our solver measures it, then continues it with our solver for ``--t-settle`` plus
 ``--t-average`` D/U and, for comparison, continues our own developed wake (t =
 ``--t-start``, 80 by default, cached) for the same time. Prints mean Cd (total and
@@ -27,12 +30,6 @@ from experiments import cli, runs
 from experiments.momentum_balance import flow_config
 from experiments.settings import SettingsError
 
-DEFAULT_SNAPSHOT = (
-    pathlib.Path(__file__).resolve().parents[2]
-    / "shared"
-    / "reference"
-    / "lilypad_init.bdim"
-)
 #: The snapshot's geometry: the published code's g/D = 0.2.
 PRESETS = ("published_code",)
 #: Centre-line samples are taken every this many D/U of the averaging window.
@@ -51,9 +48,10 @@ def build_parser():
     g.add_argument(
         "--snapshot",
         type=cli.path,
-        default=DEFAULT_SNAPSHOT,
+        required=True,
         metavar="PATH",
-        help="Lily-Pad restart snapshot (.bdim)",
+        help="Lily-Pad restart snapshot (.bdim) to compare with: the init.bdim "
+        "restart file shipped with the authors' published Lily-Pad client (required)",
     )
     g.add_argument(
         "--t-start",

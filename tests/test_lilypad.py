@@ -1,7 +1,15 @@
+import importlib
+import os
+import pathlib
+import re
+import shlex
+
 import numpy as np
 import pytest
 
 from jaxflow.lilypad import read_bdim
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_read_bdim_layout(tmp_path):
@@ -27,15 +35,26 @@ def test_read_bdim_layout(tmp_path):
         read_bdim(path, 5, 2, 24)
 
 
-def test_reference_snapshot_if_present():
-    import pathlib
+#: Where the test finds the published snapshot (the ``init.bdim`` restart file of the
+#: authors' Lily-Pad client, which the repository does not ship): this variable, else
+#: the team's reference shelf beside the checkout. Tests are not shipped, so only
+#: they may look there; the variable comes first because a clone has no shelf.
+SNAPSHOT_ENV = "JAXFLOW_LILYPAD_SNAPSHOT"
+SHELF_SNAPSHOT = ROOT.parent / "shared" / "reference" / "lilypad_init.bdim"
 
-    path = (
-        pathlib.Path(__file__).resolve().parents[2]
-        / "shared/reference/lilypad_init.bdim"
-    )
-    if not path.exists():
-        pytest.skip("shared/reference not beside the checkout")
+
+def published_snapshot() -> pathlib.Path | None:
+    given = os.environ.get(SNAPSHOT_ENV)
+    if given:
+        return pathlib.Path(given)
+    return SHELF_SNAPSHOT if SHELF_SNAPSHOT.is_file() else None
+
+
+def test_reference_snapshot_if_present():
+    path = published_snapshot()
+    if path is None:
+        pytest.skip(f"no published snapshot: set {SNAPSHOT_ENV}=PATH to test it")
+    assert path.is_file(), f"{SNAPSHOT_ENV}={path}: no such file"
     s = read_bdim(path, 384, 192, 24)
     assert float(s.t) == pytest.approx(100.0, abs=0.05)
     np.testing.assert_allclose(np.asarray(s.u[0]), 1.0)  # uniform inflow
@@ -79,3 +98,36 @@ def test_lilypad_compare_cli_on_a_small_snapshot(tmp_path, monkeypatch, capsys):
         assert np.isfinite(r["total"]["cd_mean"])
         assert set(r["centreline_u_mean"]) == {"1D", "2D", "4D"}
     assert "from_ours" in capsys.readouterr().out
+
+
+#: The documents whose command lines a user copies.
+DOCUMENTS = ("README.md", "VALIDATION.md", "RESULTS.md", "BENCHMARKS.md")
+
+
+def documented_command_lines(module: str) -> list[tuple[str, list[str]]]:
+    """``(where, argv)`` of every ``python -m MODULE ...`` in the documents and in the
+    module's own docstring: inline code spans and indented or fenced lines (a
+    trailing backslash continues a line)."""
+    found = []
+    pattern = re.compile(r"python -m " + re.escape(module) + r"\b([^`\n]*)")
+    sources = [(name, (ROOT / name).read_text()) for name in DOCUMENTS]
+    doc = importlib.import_module(module).__doc__ or ""
+    sources.append((module, doc))
+    for name, text in sources:
+        text = re.sub(r"\\\n\s*", " ", text)
+        for m in pattern.finditer(text):
+            found.append((name, shlex.split(m.group(1), comments=True)))
+    return found
+
+
+def test_documented_lilypad_compare_command_lines_parse():
+    """Every documented way to run the comparison parses: the snapshot is a required
+    path, so each names one."""
+    from experiments import lilypad_compare
+
+    lines = documented_command_lines("experiments.lilypad_compare")
+    assert {name for name, _ in lines} >= {"README.md", "VALIDATION.md"}
+    parser = lilypad_compare.build_parser()
+    for name, argv in lines:
+        args = parser.parse_args(argv)
+        assert str(args.snapshot).endswith(".bdim"), (name, argv)

@@ -63,6 +63,10 @@ def refused(module: str, argv, capsys) -> str:
     return lines[-1]
 
 
+#: The arguments a command requires (lilypad_compare: the snapshot it compares with).
+REQUIRED = {"lilypad_compare": ["--snapshot", "init.bdim"]}
+SNAP = REQUIRED["lilypad_compare"]
+
 BAD = [
     # momentum_balance
     ("momentum_balance", ["--eps1", "nan"], "--eps1 must be finite"),
@@ -93,12 +97,14 @@ BAD = [
     ("force_split", ["--dt", "0.1"], "above the stability limit"),
     ("force_split", ["--domain", "8 4"], "expected LENGTHxHEIGHT"),
     ("force_split", ["--preset", "paper"], "unrecognized arguments: --preset"),
-    # lilypad_compare
-    ("lilypad_compare", ["--t-run", "5"], "unrecognized arguments: --t-run"),
-    ("lilypad_compare", ["--preset", "paper"], "invalid choice"),
-    ("lilypad_compare", ["--t-average", "0"], "below one time step"),
-    ("lilypad_compare", ["--t-settle", "-1"], "--t-settle must be >= 0"),
-    ("lilypad_compare", ["--t-start", "0"], "not a time of the wake"),
+    # lilypad_compare (its --snapshot is required; these refusals come before the
+    # file is read)
+    ("lilypad_compare", [], "the following arguments are required: --snapshot"),
+    ("lilypad_compare", [*SNAP, "--t-run", "5"], "unrecognized arguments: --t-run"),
+    ("lilypad_compare", [*SNAP, "--preset", "paper"], "invalid choice"),
+    ("lilypad_compare", [*SNAP, "--t-average", "0"], "below one time step"),
+    ("lilypad_compare", [*SNAP, "--t-settle", "-1"], "--t-settle must be >= 0"),
+    ("lilypad_compare", [*SNAP, "--t-start", "0"], "not a time of the wake"),
     ("lilypad_compare", ["--snapshot", "/no/such.bdim"], "no snapshot file"),
     ("lilypad_compare", ["--snapshot", ""], "an empty path"),
     # benchmark
@@ -171,7 +177,7 @@ def test_json_path_is_checked_before_computing(
         "a missing folder": str(tmp_path / "no" / "out.json"),
         "empty": "",
     }[where]
-    line = refused(module, [*sub, "--json", path], capsys)
+    line = refused(module, [*sub, *REQUIRED.get(module, []), "--json", path], capsys)
     assert {
         "a directory": "is a directory",
         "a missing folder": "does not exist",
