@@ -1,7 +1,7 @@
 """A protocol A agent server for the lab client's tests (``jaxflow.tank.lab``): it
 records every call, decodes the states it is sent (volts through the calibration and
 the tare, or the ``"Cl_Cd"`` string) and answers a fixed action, or a scripted bad
-reply at the ``bad_at``-th request (``shared/TANK_PROTOCOL.md``, protocol A)."""
+reply at the ``bad_at``-th request (``docs/tank_protocol.md``, protocol A)."""
 
 from __future__ import annotations
 

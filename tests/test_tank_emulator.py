@@ -1,7 +1,7 @@
 """The protocol T emulator (``jaxflow.tank.emulator``): the tank's state machine
 in-process, and real emulator servers in subprocesses driven through
 ``jaxflow.tank.rpc`` as the agent's environment drives them
-(``shared/TANK_PROTOCOL.md``): lockstep and paced tows, wrong-order calls, refused
+(``docs/tank_protocol.md``): lockstep and paced tows, wrong-order calls, refused
 actions, the emergency stop, the watchdog, hostile bodies, and one client per tow
 (the lease).
 """
@@ -144,7 +144,7 @@ def test_in_process_server_returns_plain_types():
     try:
         proxy = rpc.connect(serving.url)
         started = proxy.tank.start_episode()
-        # The struct of the table, and the lease a tank may add (TANK_PROTOCOL.md).
+        # The struct of the table, and the lease a tank may add (docs/tank_protocol.md).
         assert started["episode"] == 1 and set(started) == {"episode", "lease"}
         assert type(started["lease"]) is str
         outs = [proxy.tank.step(0.25, -0.25) for _ in range(5)]
@@ -534,7 +534,7 @@ def test_a_client_without_a_lease_is_served_as_before(mode, tmp_path):
 
 
 def test_a_call_without_a_lease_is_served_in_a_leased_tow(tmp_path):
-    # TANK_PROTOCOL.md: a call with no lease is served as before, so a client written
+    # Protocol T: a call with no lease is served as before, so a client written
     # to the table (a lab's console, the paper's program) still reaches a tow that a
     # lease-aware client started.
     with served(tmp_path) as (emu, url, log):

@@ -1,5 +1,5 @@
 """Protocol A's lab client (``jaxflow.tank.lab``): ``drive_agent`` against a fake
-agent server (``tests/fake_agent.py``) in both encodings of ``shared/TANK_PROTOCOL.md``
+agent server (``tests/fake_agent.py``) in both encodings of ``docs/tank_protocol.md``
 (the voltage list and the ``"Cl_Cd"`` string, numbers as Java prints them), and its
 refusal of every malformed reply.
 """

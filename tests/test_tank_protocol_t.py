@@ -1,6 +1,6 @@
 """Protocol T's payloads (``jaxflow.tank.protocol``): the rig's facts
 (``tank.info``), the action check and the replies' checks that the tank and the
-agent's environment share (``shared/TANK_PROTOCOL.md``).
+agent's environment share (``docs/tank_protocol.md``).
 """
 
 from __future__ import annotations
