@@ -1,11 +1,11 @@
 """The numbers of Fan, Yang, Triantafyllou & Karniadakis (2020), written once.
 
 *Reinforcement Learning for Active Flow Control in Experiments* (arXiv 2003.03419):
-Table 1 (the simulation), the TD3 settings of its Methods, the towing tank of §2 and
-the values their published Lily-Pad client used where it differs from the text. Every
-default in the project that stands for one of these reads it from here, as gymnax's
-``EnvParams`` carry a task's constants as their defaults; the test of this module
-checks that no other library line writes them again.
+Table 1 and §2.2 (the simulation), the TD3 settings of §2.3, the towing tank of §2.1
+and §3, and the values their published Lily-Pad client used where it differs from the
+text. Every default in the project that stands for one of these reads it from here, as
+gymnax's ``EnvParams`` carry a task's constants as their defaults; the test of this
+module checks that no other library line writes them again.
 
 Units: D (main cylinder diameter), U (free stream), D/U. This module imports nothing,
 so a command's ``--help`` can show the defaults without loading JAX.
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-# -- Table 1: the simulated flow --------------------------------------------------
+# -- Table 1 and §2.2: the simulated flow ------------------------------------------
 #: Reynolds number U D / nu.
 RE = 500.0
 #: Grid cells per main-cylinder diameter (384 x 192 over the domain below).
@@ -47,10 +47,10 @@ GAP = 0.025
 CONTROL_ANGLE_DEG = 60.0
 #: The published Lily-Pad client's gap (centre distance 0.7625 D).
 GAP_PUBLISHED = 0.2
-#: The weight of Cl^2 in the drag reward of cases I and II (Fan et al. §3).
+#: The weight of Cl^2 in the drag reward of cases I and II (Fan et al. §3.2.1).
 CL_WEIGHT = 0.1
 
-# -- TD3 (Fan et al., Methods) ------------------------------------------------------
+# -- TD3 (Fan et al., §2.3) --------------------------------------------------------
 HIDDEN = (256, 256)
 LEARNING_RATE = 1e-4
 BATCH_SIZE = 512
@@ -65,7 +65,7 @@ UPDATES_PER_EPISODE = 1000
 EXPLORE_STD = 0.1
 EXPLORE_STD_POWER = 0.01
 
-# -- the Kalman filter of the tank (cases I and III) -----------------------------------
+# -- the Kalman filter of the tank (cases I and III) -------------------------------
 #: Scalar random walk per channel: process and sensor variances, initial estimate
 #: and variance, reset per episode (the published agent server's values).
 KALMAN_Q = 0.25
@@ -73,7 +73,7 @@ KALMAN_R = 11.0
 KALMAN_X0 = 0.0
 KALMAN_P0 = 1.0
 
-# -- the towing tank (§2, Fig. 3) ---------------------------------------------------
+# -- the towing tank (§2.1; its static map, §3.1; §3.2) ----------------------------
 #: Reynolds number of the main cylinder in the tank, and that of the control
 #: cylinders, Re_d = Re_D d / D.
 TANK_RE = 10_160.0
