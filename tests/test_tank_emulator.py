@@ -26,6 +26,7 @@ from tank_testing import FUZZ, emulator, fault_of, read_log
 from jaxflow.tank import emulator as te
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank import protocol as tp
+from jaxflow.tank.tow import LEASE_FORM
 
 INFO_NUMBERS = protocol.TANK_INFO_FIELDS[1:]
 
@@ -113,7 +114,7 @@ ARG = st.one_of(
 def test_tank_step_argument_checks_fuzzed(live_emulator, args):
     emu = live_emulator
     before = emu.motors
-    t_before = emu._k
+    t_before = emu.tow.k
     valid = len(args) == 2 and all(
         isinstance(a, int | float)
         and not isinstance(a, bool)
@@ -127,7 +128,7 @@ def test_tank_step_argument_checks_fuzzed(live_emulator, args):
         assert err.faultCode == protocol.BAD_ARGUMENT and not valid, err
         assert "tank.step" in err.faultString
         assert emu.motors == before  # the last valid command is kept
-        assert emu._k == t_before  # a refused call does not advance time
+        assert emu.tow.k == t_before  # a refused call does not advance time
         return
     assert valid, f"accepted {args!r}"
     assert emu.motors == (float(args[0]), float(args[1]))
@@ -612,7 +613,7 @@ def test_the_emulators_replies_pass_the_clients_checks():
         assert protocol.check_info(emu.tank_info()) == emu.tank_info()
         started = emu.tank_start_episode()
         episode, lease = protocol.check_start_reply(started)
-        assert (episode, te.LEASE_FORM.fullmatch(lease) is not None) == (1, True)
+        assert (episode, LEASE_FORM.fullmatch(lease) is not None) == (1, True)
         outs = [emu.tank_step(0.5, -0.5, lease) for _ in range(6)]  # one past done
         assert all(protocol.check_step_reply(o) == o for o in outs)
         assert outs[-1] == {**outs[-2], "live": False}

@@ -312,7 +312,7 @@ def _main_serve(args, p) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, terminate)
-    emulator._log(
+    emulator.log(
         "listening",
         host=args.host,
         port=server.port,
