@@ -63,7 +63,7 @@ class FakeAgent:
         self.calls.append((name, type(payload).__name__))
         if isinstance(payload, list):
             self.decoded.append(
-                tcal.volts_to_coefficients(payload, self.cal, self.facts, self.tare)
+                tp.volts_to_coefficients(payload, self.cal, self.facts, self.tare)
             )
         else:
             cl, cd = (float(x) for x in payload.split("_"))

@@ -1,6 +1,7 @@
-"""The force sensor's volts (``jaxflow.tank.calibration``): the conversion to
-coefficients and back (by hand and fuzzed round trips), its refusal of every
-malformed input, and the calibration file's formats and errors.
+"""The force sensor's volts (``jaxflow.tank.calibration``, decoded by
+``jaxflow.tank.protocol``): the conversion to coefficients and back (by hand and
+fuzzed round trips), its refusal of every malformed input, and the calibration file's
+formats and errors.
 """
 
 from __future__ import annotations
@@ -35,10 +36,10 @@ def test_volts_round_trip(samples, offset, cross):
     assert len(volts) == 6 * len(s) and all(type(v) is float for v in volts)
     rest = tcal.coefficients_to_volts(np.zeros((7, 2)), cal, facts, offset)
     want = s.mean(axis=0)[::-1]  # (cl, cd)
-    got = tcal.volts_to_coefficients(volts, cal, facts, tare=rest)
+    got = tp.volts_to_coefficients(volts, cal, facts, tare=rest)
     np.testing.assert_allclose(got, want, atol=1e-9, rtol=0)
-    tare = tcal.volts_to_coefficients(rest, cal, facts)
-    got2 = tcal.volts_to_coefficients(volts, cal, facts, tare=tare)
+    tare = tp.volts_to_coefficients(rest, cal, facts)
+    got2 = tp.volts_to_coefficients(volts, cal, facts, tare=tare)
     np.testing.assert_allclose(got2, want, atol=1e-9, rtol=0)
 
 
@@ -47,7 +48,7 @@ def test_volts_conversion_by_hand():
     cal = np.eye(6)
     # One lbf of lift on channel 0, two of drag on channel 1, for two samples each.
     volts = [1.0, 1.0, 2.0, 2.0] + [0.0] * 8
-    cl, cd = tcal.volts_to_coefficients(volts, cal, facts)
+    cl, cd = tp.volts_to_coefficients(volts, cal, facts)
     q = 0.5 * 1000 * 0.2**2 * 0.0508 * 9 * 0.0508
     assert cl == pytest.approx(4.44822 / q) and cd == pytest.approx(2 * 4.44822 / q)
 
@@ -99,7 +100,7 @@ def test_volts_to_coefficients_refuses_every_malformed_input(volts, tare):
     facts, cal = tp.TankFacts(), tcal.example_calibration()
     valid = _valid_volts(volts) and (tare is None or _valid_volts(tare))
     try:
-        out = tcal.volts_to_coefficients(volts, cal, facts, tare=tare)
+        out = tp.volts_to_coefficients(volts, cal, facts, tare=tare)
     except ValueError as err:
         # Refused: fine if malformed, or if absurd values overflowed.
         assert not valid or "too large" in str(err), err
@@ -120,7 +121,7 @@ def test_volts_to_coefficients_refuses_every_malformed_input(volts, tare):
 )
 def test_volts_to_coefficients_refuses_bad_calibration_or_tare(cal, tare, match):
     with pytest.raises(ValueError, match=match):
-        tcal.volts_to_coefficients([0.0] * 6, cal, tp.TankFacts(), tare=tare)
+        tp.volts_to_coefficients([0.0] * 6, cal, tp.TankFacts(), tare=tare)
 
 
 # -- the calibration file ------------------------------------------------------------
@@ -130,13 +131,13 @@ def test_load_calibration_formats(tmp_path):
     cal = tcal.example_calibration()
     spaced = tmp_path / "spaced.txt"
     np.savetxt(spaced, cal, header="ATI Gamma, serial 0000 (made up)")
-    np.testing.assert_allclose(tcal.load_calibration(spaced), cal, rtol=1e-15)
+    np.testing.assert_allclose(tp.load_calibration(spaced), cal, rtol=1e-15)
     commas = tmp_path / "commas.csv"
     rows = "\n".join(
         ", ".join(repr(float(x)) for x in row) + "  # row, with a comma" for row in cal
     )
     commas.write_text("# volts -> lbf, lbf-in\n" + rows + "\n")
-    np.testing.assert_array_equal(tcal.load_calibration(commas), cal)
+    np.testing.assert_array_equal(tp.load_calibration(commas), cal)
 
 
 @pytest.mark.parametrize(
@@ -153,13 +154,13 @@ def test_load_calibration_refuses_with_the_file_name(tmp_path, text, match):
     path = tmp_path / "cal.txt"
     path.write_text(text)
     with pytest.raises(ValueError, match=match) as info:
-        tcal.load_calibration(path)
+        tp.load_calibration(path)
     assert "cal.txt" in str(info.value)
 
 
 def test_load_calibration_missing_file(tmp_path):
     with pytest.raises(ValueError, match="nope.txt"):
-        tcal.load_calibration(tmp_path / "nope.txt")
+        tp.load_calibration(tmp_path / "nope.txt")
 
 
 CELL = st.one_of(
@@ -182,7 +183,7 @@ def test_load_calibration_fuzzed(tmp_path, rows, sep, raw):
     else:
         path.write_text("\n".join(sep.join(r) for r in rows))
     try:
-        cal = tcal.load_calibration(path)
+        cal = tp.load_calibration(path)
     except ValueError as err:
         assert "fuzz.cal" in str(err)
         return

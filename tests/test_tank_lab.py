@@ -140,11 +140,11 @@ def test_drive_agent_string_mode_refuses_malformed_actions(fake_agent):
     ],
 )
 def test_java_double_str(x, text):
-    assert tl.java_double_str(x) == text
+    assert tp.java_double_str(x) == text
 
 
 @given(st.floats(allow_nan=False, allow_infinity=False))
 def test_java_double_str_round_trips(x):
-    text = tl.java_double_str(x)
+    text = tp.java_double_str(x)
     assert float(text) == x
     assert ("E" in text) == (not (1e-3 <= abs(x) < 1e7) and x != 0)

@@ -15,11 +15,10 @@ import signal
 import sys
 
 from jaxflow.tank import rpc
-from jaxflow.tank.calibration import load_calibration
 from jaxflow.tank.cfd import CFD_PRESETS, MIN_CELLS_PER_D, CfdBackend
 from jaxflow.tank.emulator import TankEmulator
 from jaxflow.tank.lab import AgentError, drive_agent
-from jaxflow.tank.protocol import TankFacts
+from jaxflow.tank.protocol import TankFacts, load_calibration
 from jaxflow.tank.surrogate import DEFAULT_NOISE_STD
 
 #: Options of the drive mode only (refused without ``--drive-agent``).

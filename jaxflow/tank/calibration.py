@@ -4,9 +4,9 @@ Fan et al. (2020), Appendix: an ATI Gamma six-axis sensor read by the DAQ board;
 published agent server converted its six channels with a 6x6 calibration matrix to
 pounds-force, then newtons, then coefficients with 0.5 rho U^2 D L, after taring at
 rest before each tow. Protocol A's payloads (``../shared/TANK_PROTOCOL.md``) carry such
-voltages; their decoding lives in ``jaxflow.tank.protocol`` (re-exported here) and
-this module adds the lab side's encoding (:func:`coefficients_to_volts`) and an
-example calibration.
+voltages; their decoding lives in ``jaxflow.tank.protocol`` (the voltage-list check,
+``volts_to_coefficients``, ``load_calibration``) and this module adds the lab side's
+encoding (:func:`coefficients_to_volts`) and an example calibration.
 """
 
 from __future__ import annotations
@@ -16,14 +16,12 @@ import numpy as np
 # Protocol A's decoding (the voltage-list check, the conversion, the calibration
 # file) is written once in the protocol, where the agent server, which may import
 # nothing else of this package, reads it; this module keeps the lab side's encoding.
-from jaxflow.tank.protocol import (  # noqa: F401 - re-exported
+from jaxflow.tank.protocol import (
     CHANNELS,
     NEWTONS_PER_LBF,
     TankFacts,
     check_calibration,
     check_facts,
-    load_calibration,
-    volts_to_coefficients,
 )
 
 
@@ -34,7 +32,8 @@ def coefficients_to_volts(
     offset=None,
 ) -> list[float]:
     """The raw volts a sensor with ``calibration`` would read for per-sample
-    ``(Cd, Cl)`` (shape (n, 2)): the inverse of :func:`volts_to_coefficients`.
+    ``(Cd, Cl)`` (shape (n, 2)): the inverse of
+    :func:`jaxflow.tank.protocol.volts_to_coefficients`.
 
     Loads are (lift, drag, 0, 0, 0, 0) in lbf (the other axes unloaded), volts =
     calibration^-1 loads + ``offset`` (the sensor's zero, six volts; default 0).

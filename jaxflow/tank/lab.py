@@ -21,7 +21,7 @@ import numpy as np
 from jaxflow.tank import rpc
 from jaxflow.tank.calibration import coefficients_to_volts, example_calibration
 from jaxflow.tank.events import EventLog
-from jaxflow.tank.protocol import (  # java_double_str: the name lab had for it
+from jaxflow.tank.protocol import (
     PayloadError,
     TankFacts,
     is_real,
