@@ -19,7 +19,7 @@ This module is the XML-RPC surface: the method table (with the argument counts),
 the payloads decoded through ``jaxflow.tank.protocol`` (its "protocol A payloads"),
 the run folder and its manifest, the command line. The agent it drives, TD3 with the
 Kalman filter and the case's reward, its episode record, the background training and
-the checkpoints, is ``agents.tank_agent``.
+the checkpoints, is ``agents.tank`` (:class:`agents.tank.agent.TankAgent`).
 
 What this server does differently from the published one, on purpose:
 
@@ -41,7 +41,7 @@ What this server does differently from the published one, on purpose:
   labs can never mix their steps into one record and one filter; so are its
   ``start_episode``, ``init`` and ``restore`` while the episode is unfinished (not
   yet handed to ``train`` or saved by ``save_eval``) and its owner was heard from
-  within 30 s (``agents.tank_agent.OWNER_SILENCE_S``). After that silence the owner
+  within 30 s (``agents.tank.ownership.OWNER_SILENCE_S``). After that silence the owner
   is taken to be gone (a lab whose program restarted) and the caller takes over; the
   former owner's next request is refused. A single client is served exactly as
   before.
@@ -94,16 +94,10 @@ import numpy as np
 
 from agents import checkpoint, runfolder
 from agents.runfolder import MANIFEST, RunError
-from agents.tank_agent import (  # noqa: F401 - the names this module had
-    MAX_TRAIN_STEPS,
-    METRICS_FIELDS,
-    TANK,
-    UPDATE_CHUNK,
-    Refused,
-    ServeConfig,
-    TankAgent,
-)
-from jaxflow.envs.cylinders import (  # noqa: F401 - CASES, REWARDS: serve's names
+from agents.tank.agent import TankAgent
+from agents.tank.config import TANK, ServeConfig
+from agents.tank.refusal import Refused, is_int, show
+from jaxflow.envs.cylinders import (
     CASES,
     FILTERS,
     REWARDS,
@@ -111,27 +105,8 @@ from jaxflow.envs.cylinders import (  # noqa: F401 - CASES, REWARDS: serve's nam
     skin_friction_coefficient,
 )
 from jaxflow.tank import protocol, rpc
-from jaxflow.tank.protocol import MAX_COEFFICIENT  # noqa: F401 - serve's name
 
 log = logging.getLogger("agents.serve")
-
-BAD_ARGUMENT, WRONG_STATE, INTERNAL = (
-    protocol.BAD_ARGUMENT,
-    protocol.WRONG_STATE,
-    protocol.INTERNAL,
-)
-
-
-def _show(payload: Any, limit: int = 80) -> str:
-    """A short ``repr`` of a payload for a fault message."""
-    text = repr(payload)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _is_int(value: Any) -> bool:
-    # XML-RPC booleans arrive as Python bools, which are ints: refuse them.
-    return isinstance(value, int) and not isinstance(value, bool)
-
 
 # -- payloads (decoded by jaxflow.tank.protocol, refused as faults) -----------------
 
@@ -142,7 +117,7 @@ def parse_state_string(payload: Any) -> tuple[float, float]:
     try:
         return protocol.parse_state(payload)
     except protocol.PayloadError as err:
-        raise rpc.fault(BAD_ARGUMENT, str(err)) from None
+        raise rpc.fault(protocol.BAD_ARGUMENT, str(err)) from None
 
 
 def parse_voltages(payload: Any) -> np.ndarray:
@@ -151,14 +126,11 @@ def parse_voltages(payload: Any) -> np.ndarray:
     try:
         return protocol.check_voltages(payload)
     except protocol.PayloadError as err:
-        raise rpc.fault(BAD_ARGUMENT, str(err)) from None
-
-
-format_action = protocol.format_action
+        raise rpc.fault(protocol.BAD_ARGUMENT, str(err)) from None
 
 
 def _answers(fn):
-    """A protocol method: the agent's refusals (``tank_agent.Refused``) and the
+    """A protocol method: the agent's refusals (``agents.tank.refusal.Refused``) and the
     protocol's payload errors become the faults the client sees."""
 
     def call(self, *args):
@@ -167,7 +139,7 @@ def _answers(fn):
         except Refused as err:
             raise rpc.fault(err.code, str(err)) from None
         except protocol.PayloadError as err:
-            raise rpc.fault(BAD_ARGUMENT, str(err)) from None
+            raise rpc.fault(protocol.BAD_ARGUMENT, str(err)) from None
 
     call.__name__, call.__doc__ = fn.__name__, fn.__doc__
     return call
@@ -177,7 +149,7 @@ def _answers(fn):
 
 
 class AgentServer:
-    """Protocol A's methods over :class:`agents.tank_agent.TankAgent`, usable
+    """Protocol A's methods over :class:`agents.tank.agent.TankAgent`, usable
     in-process; :func:`make_server` serves it.
 
     Public methods are the protocol's (same names, arguments and returns); each
@@ -250,7 +222,7 @@ class AgentServer:
     def _need_calibration(self):
         if self._calibration is None:
             raise rpc.fault(
-                BAD_ARGUMENT,
+                protocol.BAD_ARGUMENT,
                 "got a voltage list, but this server has no sensor calibration: "
                 "start it with --calibration FILE (the 6x6 matrix)",
             )
@@ -262,7 +234,7 @@ class AgentServer:
             coeffs = protocol.volts_to_coefficients(volts, self._calibration,
                                                     self._facts)
         except ValueError as err:
-            raise rpc.fault(BAD_ARGUMENT, f"bad voltage list: {err}") from err
+            raise rpc.fault(protocol.BAD_ARGUMENT, f"bad voltage list: {err}") from err
         where = "the voltages (check the calibration)"
         return tuple(protocol.check_coefficient(float(c), name, where)
                      for name, c in zip(("Cl", "Cd"), coeffs, strict=True))
@@ -275,9 +247,9 @@ class AgentServer:
             volts = parse_voltages(payload)
             return self._coefficients(volts), "voltage"
         raise rpc.fault(
-            BAD_ARGUMENT,
+            protocol.BAD_ARGUMENT,
             f"a state is a 'Cl_Cd' string or a list of 6 n raw voltages, got "
-            f"{_show(payload)}",
+            f"{show(payload)}",
         )
 
     # -- protocol A ----------------------------------------------------------------
@@ -285,10 +257,10 @@ class AgentServer:
     def init(self, k: Any) -> bool:
         """``k = -1``: a fresh agent and buffer -> False; ``k >= 0``: restore
         checkpoint ``k`` -> True (a missing one is a fault, never a fresh agent)."""
-        if not _is_int(k) or k < -1:
-            raise rpc.fault(BAD_ARGUMENT,
+        if not is_int(k) or k < -1:
+            raise rpc.fault(protocol.BAD_ARGUMENT,
                             f"init takes an episode number >= 0, or -1 for a fresh "
-                            f"agent; got {_show(k)}")
+                            f"agent; got {show(k)}")
         if k == -1:
             self.agent.fresh(caller=rpc.caller())
             return False
@@ -313,9 +285,9 @@ class AgentServer:
             tare, mode = None, "string"
         else:
             raise rpc.fault(
-                BAD_ARGUMENT,
+                protocol.BAD_ARGUMENT,
                 f"start_episode takes -1 (string states) or a list of 6 n raw "
-                f"voltages (the tare), got {_show(x)}",
+                f"voltages (the tare), got {show(x)}",
             )
         self.agent.start_episode(owner=rpc.caller(), mode=mode, tare=tare)
         return True
@@ -336,7 +308,7 @@ class AgentServer:
         action = self.agent.act(cl_cd, stochastic=stochastic, mode=mode,
                                 caller=rpc.caller())
         if mode == "string":
-            return format_action(action)
+            return protocol.format_action(action)
         return [float(a) for a in action]
 
     @_answers
@@ -439,7 +411,7 @@ class AgentServer:
 def _with_arity(name, fn, counts, what):
     def call(*params):
         if counts is not None and len(params) not in counts:
-            raise rpc.fault(BAD_ARGUMENT,
+            raise rpc.fault(protocol.BAD_ARGUMENT,
                             f"{name} takes {what}; got {len(params)} arguments")
         return fn(*params)
 
@@ -462,7 +434,6 @@ def _with_arity(name, fn, counts, what):
 COMMAND = "agents.serve"
 #: Settings that may differ on resume: where the folder is, how much to log.
 RESUME_FREE_SETTINGS = ("run_dir", "verbose")
-RunDirError = RunError  # the name this module had for it (tests use it)
 
 
 def open_run_dir(path) -> runfolder.Run:

@@ -24,10 +24,22 @@ import math
 import statistics
 import sys
 import tempfile
+import threading
 import time
 import xmlrpc.client
 
 import numpy as np
+
+from agents import serve
+from agents.tank.config import ServeConfig
+from agents.td3 import TD3Config, TD3Params
+from agents.trainer import TrainConfig, make_trainer, precompile
+from experiments import cli, runs
+from jaxflow.tank import calibration as tcal
+from jaxflow.tank import emulator as te
+from jaxflow.tank import protocol as tp
+from jaxflow.tank import rpc
+from jaxflow.tank.env import make_tank_env
 
 
 def _per_call(fn, n: int) -> list[float]:
@@ -82,11 +94,6 @@ def callback_overhead(n: int) -> dict:
 def protocol_t(steps: int) -> dict:
     import jax
 
-    from agents.td3 import TD3Config, TD3Params
-    from agents.trainer import TrainConfig, make_trainer, precompile
-    from jaxflow.tank import emulator as te
-    from jaxflow.tank.env import make_tank_env
-
     serving = te.serve(te.TankEmulator(lockstep=True, watchdog_s=30.0))
     try:
         env = make_tank_env(serving.url)
@@ -114,11 +121,6 @@ def protocol_t(steps: int) -> dict:
 
 
 def protocol_a(requests: int) -> dict:
-    from agents import serve
-    from jaxflow.tank import calibration as tcal
-    from jaxflow.tank import protocol as tp
-    from jaxflow.tank import rpc
-
     cal = tcal.example_calibration()
     facts = tp.TankFacts()
     volts = tcal.coefficients_to_volts(
@@ -128,11 +130,9 @@ def protocol_a(requests: int) -> dict:
     out = {}
     with tempfile.TemporaryDirectory() as run_dir:
         agent = serve.AgentServer(
-            serve.ServeConfig(run_dir=run_dir), calibration=cal, facts=facts
+            ServeConfig(run_dir=run_dir), calibration=cal, facts=facts
         )
         server = serve.make_server(agent, port=0)
-        import threading
-
         threading.Thread(target=server.serve_forever, daemon=True).start()
         proxy = rpc.connect(f"http://127.0.0.1:{server.port}/")
         try:
@@ -156,8 +156,6 @@ def protocol_a(requests: int) -> dict:
 
 def add_arguments(p) -> None:
     """``--steps``, ``--json PATH``, ``--no-progress`` (on ``p`` or a subparser)."""
-    from experiments import cli
-
     p.add_argument(
         "--steps", type=cli.positive_int, default=500,
         help="calls (and requests) timed per measurement",
@@ -170,8 +168,6 @@ def add_arguments(p) -> None:
 
 
 def build_parser():
-    from experiments import cli
-
     p = cli.make_parser("python -m experiments.bench_tank", __doc__)
     add_arguments(p)
     return p
@@ -210,8 +206,6 @@ def run(args) -> dict:
 
 
 def main(argv=None) -> dict:
-    from experiments import cli, runs
-
     parser = build_parser()
     with cli.errors(parser):
         args = parser.parse_args(argv)

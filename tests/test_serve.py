@@ -20,8 +20,9 @@ import servers
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents import serve
-from agents.serve import AgentServer, ServeConfig, parse_state_string
+from agents import runfolder, serve
+from agents.serve import AgentServer, parse_state_string
+from agents.tank.config import ServeConfig
 from jaxflow.tank import calibration as tcal
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank import protocol as tp
@@ -317,9 +318,6 @@ def test_in_process_calls_are_the_local_client(tmp_path):
 def test_serve_follows_agents_runfolder():
     """The server's run folder is agents.runfolder's (no copy of its own), reached
     without importing experiments/."""
-    from agents import runfolder
-
-    assert serve.RunDirError is runfolder.RunError
     assert serve.build_parser().formatter_class is runfolder.HelpFormatter
     code = ("import sys, agents.serve; print(sorted(m for m in sys.modules "
             "if m.split('.')[0] == 'experiments'))")
@@ -340,7 +338,7 @@ def test_resume_takes_free_options_and_refuses_a_live_server(tmp_path):
         "--verbose"])
     assert resume and args.host == "0.0.0.0" and args.token == "t" and args.verbose
     assert args.run_dir == str(d) and args.hidden == [16, 16] and args.batch == 8
-    with pytest.raises(serve.RunDirError, match="--seed is 0 in the run folder but 1"):
+    with pytest.raises(runfolder.RunError, match="--seed is 0 in the run folder but 1"):
         serve.resolve_args(parser, ["--resume", str(d), "--seed", "1"])
     # Any live process of this machine holding it refuses it, not only a python one.
     m = json.loads((d / "config.json").read_text())
@@ -349,7 +347,7 @@ def test_resume_takes_free_options_and_refuses_a_live_server(tmp_path):
         m["state"]["status"], m["pid"] = "running", sleeper.pid
         m["host"] = socket.gethostname()
         (d / "config.json").write_text(json.dumps(m))
-        with pytest.raises(serve.RunDirError,
+        with pytest.raises(runfolder.RunError,
                            match=rf"still serving it \(process {sleeper.pid} "):
             serve.resolve_args(parser, ["--resume", str(d)])
     finally:

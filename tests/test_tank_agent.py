@@ -1,4 +1,4 @@
-"""The agent protocol A's server drives (agents.tank_agent), in process: rewards,
+"""The agent protocol A's server drives (agents.tank), in process: rewards,
 the filter, the background training, the states its refusals name, one client per
 episode, the policy outside an episode; the checkpoints' stale temporary files; and
 the rule that ``agents`` imports nothing of ``jaxflow.tank`` but its protocol and
@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from agents import checkpoint
-from agents.tank_agent import Refused, ServeConfig, TankAgent
+from agents.tank.agent import TankAgent
+from agents.tank.config import ServeConfig
+from agents.tank.refusal import Refused
 from jaxflow import filters
 from jaxflow.envs.cylinders import TANK_RE_D_SMALL, skin_friction_coefficient
 from jaxflow.tank import protocol
@@ -154,7 +156,7 @@ def test_training_error_is_reported_on_the_next_call(tmp_path, monkeypatch):
     def broken(*args):
         raise RuntimeError("simulated failure")
 
-    monkeypatch.setattr(a, "_update", broken)
+    monkeypatch.setattr(a._trainer, "update", broken)
     run_episode(a, [(0.1, 1.0)] * 2)
     assert a.train(10) == 3
     msg = refused(a.start_episode, code=protocol.INTERNAL, match="simulated failure")
@@ -178,8 +180,8 @@ def test_refusals_name_the_real_state(tmp_path, monkeypatch):
         match=("state 'idle'", "start_episode"),
     )
     run_episode(a, [(i / 10, 1.0) for i in range(10)])  # 9 transitions >= a batch
-    blocked = Blocked(a._update)
-    monkeypatch.setattr(a, "_update", blocked)
+    blocked = Blocked(a._trainer.update)
+    monkeypatch.setattr(a._trainer, "update", blocked)
     a.train(5)
     try:
         for _ in range(600):
@@ -234,7 +236,7 @@ def test_an_episode_belongs_to_the_client_that_started_it(tmp_path):
     a = make_agent(tmp_path)
     a.start_episode(owner="client A")
     a.act((0.1, 1.0), stochastic=True, caller="client A")
-    kf, key = a.record.kf, a._key
+    kf, key = a.record.kf, a.state.key
     for call, args, kwargs in [
         (a.act, ((0.2, 1.1),), {"stochastic": True}),
         (a.act, ((0.2, 1.1),), {"stochastic": False}),
@@ -250,7 +252,7 @@ def test_an_episode_belongs_to_the_client_that_started_it(tmp_path):
             match=("episode 1 belongs to another client (client A)", "not to client B"),
         )
     # Nothing of B's reached the record, the filter or the key.
-    assert a.record.steps == 1 and a.record.kf is kf and a._key is key
+    assert a.record.steps == 1 and a.record.kf is kf and a.state.key is key
     assert not (tmp_path / "eval").exists() and not (tmp_path / "episodes").exists()
     a.act((0.2, 1.1), stochastic=True, caller="client A")
     assert a.record.steps == 2
@@ -308,9 +310,9 @@ def test_deterministic_request_outside_an_episode_is_the_policy_only(tmp_path):
     time; outside an episode it is answered from a fresh filter, recording nothing.
     A stochastic one stays refused."""
     a = make_agent(tmp_path)  # Kalman: a fresh filter is visible in the answer
-    key = a._key
+    key = a.state.key
     outside = a.act((0.3, 0.9), stochastic=False, caller="client X")
-    assert a.record is None and a._key is key
+    assert a.record is None and a.state.key is key
     assert outside.shape == (2,) and np.all(np.abs(outside) <= 1)
     # The same as the first step of an episode, whose filter is fresh too.
     first = run_episode(a, [(0.3, 0.9)], stochastic=False)[0]
@@ -427,9 +429,10 @@ def _tank_imports(path: Path) -> set[str]:
 def test_agents_import_only_the_protocol_and_rpc_of_the_tank():
     """Issue 18: imports run experiments -> agents -> jaxflow, and ``agents`` takes
     of ``jaxflow.tank`` only its protocol and its RPC plumbing."""
-    files = sorted((ROOT / "agents").glob("*.py"))
-    assert {"serve.py", "tank_agent.py"} <= {f.name for f in files}
-    used = {f.name: _tank_imports(f) for f in files}
+    files = sorted((ROOT / "agents").rglob("*.py"))
+    names = {f.relative_to(ROOT / "agents").as_posix() for f in files}
+    assert {"serve.py", "tank/agent.py"} <= names
+    used = {f.relative_to(ROOT / "agents").as_posix(): _tank_imports(f) for f in files}
     bad = {
         name: sorted(mods - {"protocol", "rpc"})
         for name, mods in used.items()
@@ -437,7 +440,10 @@ def test_agents_import_only_the_protocol_and_rpc_of_the_tank():
     }
     assert bad == {}, bad
     assert used["serve.py"] == {"protocol", "rpc"}
-    assert used["tank_agent.py"] == {"protocol"}
+    # The agent (agents/tank/) takes the protocol only: the RPC is the server's.
+    assert set().union(*(m for n, m in used.items() if n.startswith("tank/"))) == {
+        "protocol"
+    }
 
 
 def test_the_import_rule_sees_every_form(tmp_path):

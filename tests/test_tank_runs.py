@@ -19,10 +19,13 @@ from fake_tank import serve as fake_tank
 from runhelp import forbid, manifest
 
 from agents import serve
+from agents.runfolder import RunError
+from agents.tank.config import ServeConfig
 from experiments import bench_tank, runs, tank_control, tank_study
 from experiments import tank_drag_reduction as tdr
 from experiments.settings import SettingsError
 from experiments.tank_control import TankLink, TankSettings
+from jaxflow.envs import cylinders
 from jaxflow.tank.env import TankLinkLost
 
 TINY = ["--hidden", "8", "8", "--batch", "8", "--updates", "5"]
@@ -374,10 +377,7 @@ def test_settings_accept_numpy_and_refuse_strings_for_numbers():
 
 
 def test_the_paper_constants_come_from_one_place():
-    from jaxflow.envs import cylinders
-
     assert tank_control.CASES is cylinders.CASES
-    assert serve.CASES is cylinders.CASES and serve.REWARDS is cylinders.REWARDS
     assert TankSettings(case="III").filter == "kalman"
     assert TankSettings(case="II").reward == "drag-lift"
 
@@ -510,13 +510,13 @@ def test_serve_manifest_and_state(tmp_path):
 
 def test_serve_refuses_a_used_or_foreign_folder(tmp_path):
     served_folder(tmp_path / "a").close()
-    config = serve.ServeConfig(run_dir=str(tmp_path / "a"), hidden=(16, 16), batch=8,
+    config = ServeConfig(run_dir=str(tmp_path / "a"), hidden=(16, 16), batch=8,
                                capacity=5000)
-    with pytest.raises(serve.RunDirError, match="holds a run of agents.serve; use "
+    with pytest.raises(RunError, match="holds a run of agents.serve; use "
                        "--resume"):
         serve.AgentServer(config, warm_up=False)
     other = dataclasses.replace(config, hidden=(8,))
-    with pytest.raises(serve.RunDirError,
+    with pytest.raises(RunError,
                        match=r"setting 'hidden' is \[16, 16\] in the run folder"):
         serve.AgentServer(other, warm_up=False, resume=True)
     # A folder still served by a live process on this machine.
@@ -524,7 +524,7 @@ def test_serve_refuses_a_used_or_foreign_folder(tmp_path):
     m["state"]["status"], m["pid"], m["host"] = "running", os.getppid(), \
         socket.gethostname()
     (tmp_path / "a" / runs.MANIFEST).write_text(json.dumps(m))
-    with pytest.raises(serve.RunDirError, match="still serving it"):
+    with pytest.raises(RunError, match="still serving it"):
         serve.AgentServer(config, warm_up=False, resume=True)
 
 
