@@ -26,6 +26,7 @@ from tank_testing import FUZZ, emulator, fault_of, read_log
 from jaxflow.tank import emulator as te
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank import protocol as tp
+from jaxflow.tank.env import REFUSED, make_tank_env
 from jaxflow.tank.tow import LEASE_FORM
 
 INFO_NUMBERS = protocol.TANK_INFO_FIELDS[1:]
@@ -631,8 +632,6 @@ def _drive_env(url, on_step=None, still_tow=True):
     import jax
     import jax.numpy as jnp
 
-    from jaxflow.tank.env import make_tank_env
-
     env = make_tank_env(url, spare_s=0.0, on_step=on_step)
     key = jax.random.PRNGKey(0)
     _, state = jax.jit(env.reset)(key)
@@ -694,8 +693,6 @@ def test_the_project_env_sends_the_lease(tank_leases, tmp_path):
 
 
 def test_the_env_checks_the_step_reply_with_the_protocol(tmp_path):
-    from jaxflow.tank.env import REFUSED
-
     calls = []
 
     def wrap(emu):
