@@ -59,11 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def settings_from_args(args):
     from experiments.flow_control import Settings, SettingsError
-    from jaxflow.envs.cylinders import TANK_RE_D_SMALL, skin_friction_coefficient
 
     c_f = args.c_f
     if c_f == "tank":
-        c_f = skin_friction_coefficient(TANK_RE_D_SMALL)
+        c_f = paper.skin_friction_coefficient(paper.TANK_RE_SMALL)
     elif c_f is not None:
         try:
             c_f = float(c_f)

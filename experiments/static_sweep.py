@@ -39,7 +39,7 @@ import numpy as np
 from experiments import cli, runs
 from experiments.settings import SettingsBase, SettingsError
 from jaxflow import paper, validate
-from jaxflow.envs.cylinders import PRESETS, skin_friction_coefficient
+from jaxflow.envs.cylinders import PRESETS
 
 COMMAND = "experiments.static_sweep"
 TABLE = "table.csv"
@@ -585,7 +585,7 @@ def run_sweep(prep: cli.Prepared) -> dict:
             bar.close()
         wall = time.perf_counter() - start
         d_ratio = config.bodies[1].d / config.bodies[0].d
-        c_f = skin_friction_coefficient(config.re * d_ratio)
+        c_f = paper.skin_friction_coefficient(config.re * d_ratio)
         summary = summarise(rows, s.eps_max, d_ratio, c_f)
         summary["wall_time_s_this_run"] = wall
         summary["wall_time_s_total"] = wall_before + wall

@@ -95,11 +95,6 @@ class CylinderTask:
         return dataclasses.replace(self, **changes)
 
 
-# the tank side reads these until it imports them from jaxflow.paper
-TANK_RE_D_SMALL = paper.TANK_RE_SMALL
-skin_friction_coefficient = paper.skin_friction_coefficient
-
-
 class _EnvParams(NamedTuple):
     """Traced parameters of the task (each can be vmapped or differentiated).
 

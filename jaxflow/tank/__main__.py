@@ -16,11 +16,10 @@ import sys
 
 from jaxflow import paper
 from jaxflow.tank import rpc
-from jaxflow.tank.calibration import load_calibration
 from jaxflow.tank.cfd import CFD_PRESETS, MIN_CELLS_PER_D, CfdBackend
 from jaxflow.tank.emulator import TankEmulator
 from jaxflow.tank.lab import AgentError, drive_agent
-from jaxflow.tank.protocol import TankFacts
+from jaxflow.tank.protocol import TankFacts, load_calibration
 from jaxflow.tank.surrogate import DEFAULT_NOISE_STD
 
 #: Options of the drive mode only (refused without ``--drive-agent``).
@@ -316,7 +315,7 @@ def _main_serve(args, p) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, terminate)
-    emulator._log(
+    emulator.log(
         "listening",
         host=args.host,
         port=server.port,

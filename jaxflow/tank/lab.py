@@ -21,8 +21,8 @@ import numpy as np
 from jaxflow import paper
 from jaxflow.tank import rpc
 from jaxflow.tank.calibration import coefficients_to_volts, example_calibration
-from jaxflow.tank.emulator import EventLog
-from jaxflow.tank.protocol import (  # java_double_str: the name lab had for it
+from jaxflow.tank.events import EventLog
+from jaxflow.tank.protocol import (
     PayloadError,
     TankFacts,
     is_real,
