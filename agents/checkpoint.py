@@ -14,7 +14,6 @@ POSIX: a reader sees the old checkpoint or the new one, never half of one.
 
 import json
 import os
-import re
 from pathlib import Path
 from typing import Any
 
@@ -23,76 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from jaxflow import files
+
 FILENAME = "checkpoint.msgpack"
 METADATA = "checkpoint.json"
 
 
 def _is_typed_key(x: Any) -> bool:
     return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
-
-
-#: The temporary file ``atomic_write`` writes beside ``path``: ``.NAME.tmp-PID``.
-_TEMP = re.compile(r"\.(?P<name>.+)\.tmp-(?P<pid>[0-9]+)")
-
-
-def _temp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def atomic_write(path: Path, payload: bytes) -> None:
-    """Write ``payload`` to ``path`` atomically (temporary file, fsync, rename)."""
-    tmp = _temp_path(path)
-    with open(tmp, "wb") as f:
-        f.write(payload)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    # Persist the rename itself (the directory entry).
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process: alive
-        return True
-    except (OverflowError, ValueError):  # not a pid this system can have
-        return False
-    return True
-
-
-def clean_stale_temps(root: str | os.PathLike) -> list[Path]:
-    """Remove the temporary files that :func:`atomic_write` left under ``root``
-    (recursively) when its process died before the rename (``kill -9`` or a crash
-    during a save); returns the paths removed.
-
-    Such a file holds half a checkpoint at most, and the final file beside it is
-    intact (the rename never happened), so nothing is lost. A file whose writer is
-    alive on this machine (this process included) is being written and is kept; a
-    dead writer's pid reused by a live process keeps its file too (left, not lost).
-    """
-    removed = []
-    for folder, _, names in os.walk(root):
-        for name in names:
-            m = _TEMP.fullmatch(name)
-            if m is None:
-                continue
-            pid = int(m.group("pid"))
-            if pid == os.getpid() or _pid_alive(pid):
-                continue
-            path = Path(folder) / name
-            try:
-                path.unlink()
-            except FileNotFoundError:  # removed meanwhile
-                continue
-            removed.append(path)
-    return sorted(removed)
 
 
 def save(directory: str | os.PathLike, tree: Any, metadata: dict | None = None) -> Path:
@@ -105,10 +42,10 @@ def save(directory: str | os.PathLike, tree: Any, metadata: dict | None = None) 
     directory.mkdir(parents=True, exist_ok=True)
     host = _encode(tree)
     path = directory / FILENAME
-    atomic_write(path, serialization.to_bytes(host))
+    files.atomic_write(path, serialization.to_bytes(host))
     if metadata is not None:
         text = json.dumps(metadata, indent=2, sort_keys=True, default=str)
-        atomic_write(directory / METADATA, text.encode())
+        files.atomic_write(directory / METADATA, text.encode())
     return path
 
 

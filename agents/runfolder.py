@@ -1,8 +1,8 @@
 """The one run-folder protocol of every command that writes results.
 
 It lives in ``agents/`` because ``agents.serve`` and every ``experiments`` command use
-it, and ``agents/`` imports nothing from ``experiments/`` (the commands reach it
-through ``experiments.runs``, which re-exports it).
+it, and ``agents/`` imports nothing from ``experiments/`` (the commands import it
+from here).
 
 A run folder is created by one command and belongs to it. Its manifest,
 ``config.json``, is written first and atomically, before any computing, and rewritten
@@ -56,6 +56,8 @@ import time
 from collections.abc import Iterable, Sequence
 from importlib import metadata as importlib_metadata
 
+from jaxflow import files
+
 MANIFEST = "config.json"
 #: Packages whose versions every manifest records.
 PACKAGES = ("jaxflow-rl", "jax", "jaxlib", "flax", "optax", "chex", "numpy")
@@ -86,13 +88,6 @@ class HelpFormatter(
 # -- small helpers ------------------------------------------------------------------
 
 
-def atomic_write_text(path: pathlib.Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (temporary file, fsync, rename)."""
-    from agents.checkpoint import atomic_write
-
-    atomic_write(pathlib.Path(path), text.encode())
-
-
 def json_value(x):
     """JSON's view of a value: paths as strings, tuples as lists, numpy scalars as
     numbers, anything else unknown as its ``str``."""
@@ -109,7 +104,6 @@ def json_value(x):
     return str(x)
 
 
-_json_value = json_value  # the name experiments.runs has always had
 
 
 def error_line(error: BaseException | str) -> str:
@@ -167,7 +161,7 @@ def check_output_file(path, flag: str) -> pathlib.Path | None:
 def write_output_json(path, data) -> None:
     """``--json PATH``: the results, written atomically (by the first process)."""
     if path is not None and writes_here():
-        atomic_write_text(pathlib.Path(path), json.dumps(json_value(data), indent=2))
+        files.atomic_write(path, json.dumps(json_value(data), indent=2))
 
 
 def writes_here() -> bool:
@@ -345,7 +339,7 @@ class Run:
         self.manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         if not writes_here():
             return
-        atomic_write_text(
+        files.atomic_write(
             self.path / MANIFEST, json.dumps(json_value(self.manifest), indent=2)
         )
 

@@ -92,12 +92,12 @@ from typing import Any
 
 import numpy as np
 
-from agents import checkpoint, runfolder
+from agents import runfolder
 from agents.runfolder import MANIFEST, RunError
 from agents.tank.agent import TankAgent
 from agents.tank.config import TANK, ServeConfig
 from agents.tank.refusal import Refused, is_int, show
-from jaxflow import paper
+from jaxflow import files, paper
 from jaxflow.envs.cylinders import (
     CASES,
     FILTERS,
@@ -193,7 +193,7 @@ class AgentServer:
                                            free=RESUME_FREE_SETTINGS)
             # No live process serves it (open_run_dir): a temporary file in it is a
             # crashed save's, and the file it was to replace is intact.
-            for path in checkpoint.clean_stale_temps(self._run_dir):
+            for path in files.clean_stale_temps(self._run_dir):
                 log.info("removed %s, left by an interrupted save", path)
         else:
             runfolder.check_new(self._run_dir, COMMAND)
@@ -391,7 +391,7 @@ class AgentServer:
         with self._lock:
             self._manifest["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             self._run_dir.mkdir(parents=True, exist_ok=True)
-            checkpoint.atomic_write(
+            files.atomic_write(
                 self._run_dir / MANIFEST,
                 json.dumps(self._manifest, indent=2, default=str).encode(),
             )
@@ -420,7 +420,7 @@ def _with_arity(name, fn, counts, what):
 
 # -- the run folder -----------------------------------------------------------------
 #
-# The project's one run protocol (agents.runfolder; experiments.runs re-exports it):
+# The project's one run protocol (agents.runfolder):
 # a new server takes a folder that does not exist or is empty, anything else is
 # refused in one line naming what is there; ``--resume DIR`` (``resume=True``) is the
 # one way to serve a folder again, only one of this command with the same settings;

@@ -37,7 +37,8 @@ import statistics
 import tempfile
 import time
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsError
 from jaxflow import paper
 
@@ -219,7 +220,7 @@ def episode_settings(args: argparse.Namespace, values: dict, seeds: int, episode
     """The main job's settings (``experiments.flow_control.Settings``) for ``seeds``
     seeds and ``episodes`` episodes, checked with their flow; one
     :class:`SettingsError` line."""
-    from experiments.flow_control import Settings
+    from experiments.flow_settings import Settings
 
     changes = dict(
         preset=args.preset,
@@ -310,7 +311,7 @@ def device_memory(device) -> tuple[int, str]:
     if stats.get("bytes_limit"):
         free = int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
         return free, "the device's memory_stats: bytes_limit less bytes_in_use"
-    return int(runs.total_memory()), "the host's memory (os.sysconf)"
+    return int(runfolder.total_memory()), "the host's memory (os.sysconf)"
 
 
 def flow_bytes(compiled, cfg) -> tuple[int, str]:
@@ -528,8 +529,8 @@ def time_episodes(args, plan: dict, per_flow: int, have: int) -> list[dict]:
     too big for the device skipped."""
     import jax
 
-    from experiments.flow_control import read_metrics
     from experiments.flow_control import run as train
+    from experiments.flow_records import read_metrics
 
     rows, first_per_seed = [], None
     for seeds in plan["values"]["seeds_list"]:
@@ -552,7 +553,7 @@ def time_episodes(args, plan: dict, per_flow: int, have: int) -> list[dict]:
                 t0 = time.perf_counter()
                 try:
                     train(s, folder, progress=not args.no_progress, reference=False)
-                except runs.RunError as err:  # the host's memory (Settings.memory)
+                except runfolder.RunError as err:  # the host's memory (Settings.memory)
                     reason = f"skipped: {str(err).strip().splitlines()[0]}"
                 except jax.errors.JaxRuntimeError as err:
                     reason = _out_of_memory(err)

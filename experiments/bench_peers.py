@@ -45,7 +45,8 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from jaxflow import paper
 
 #: The peers in the order they run, and the module each needs.
@@ -673,9 +674,9 @@ def main(argv=None):
             else:
                 print(json.dumps(rows, indent=2))
             return rows
-        runs.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.json, "--json")
         rows = run(args)
-        runs.write_output_json(args.json, rows)
+        runfolder.write_output_json(args.json, rows)
     return rows
 
 

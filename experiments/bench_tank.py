@@ -30,11 +30,11 @@ import xmlrpc.client
 
 import numpy as np
 
-from agents import serve
+from agents import runfolder, serve
 from agents.tank.config import ServeConfig
 from agents.td3 import TD3Config, TD3Params
 from agents.trainer import TrainConfig, make_trainer, precompile
-from experiments import cli, runs
+from experiments import cli
 from jaxflow import paper
 from jaxflow.tank import calibration as tcal
 from jaxflow.tank import emulator as te
@@ -210,9 +210,9 @@ def main(argv=None) -> dict:
     parser = build_parser()
     with cli.errors(parser):
         args = parser.parse_args(argv)
-        runs.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.json, "--json")
         result = run(args)
-        runs.write_output_json(args.json, result)
+        runfolder.write_output_json(args.json, result)
     return result
 
 

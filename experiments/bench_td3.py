@@ -34,9 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents import buffer as replay
+from agents import runfolder
 from agents.td3 import TD3Config, TD3Params, make_td3, seed_keys, vmap_axes
 from agents.trainer import seed_vmapped_update
-from experiments import cli, runs
+from experiments import cli
 from experiments.settings import SettingsError
 from jaxflow import paper
 
@@ -111,7 +112,7 @@ def check(args: argparse.Namespace) -> None:
         )
     sb3 = "" if args.no_sb3 else ", SB3's"
     n = 1 + args.seeds + (0 if args.no_sb3 else 1)
-    runs.check_memory(
+    runfolder.check_memory(
         buffer_bytes(args),
         f"{n} replay buffers of {args.capacity} transitions (one seed, "
         f"{args.seeds} vmapped{sb3})",
@@ -453,10 +454,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     with cli.errors(parser):
         args = parser.parse_args(argv)
-        runs.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.json, "--json")
         check(args)
         results = run(args)
-        runs.write_output_json(args.json, results)
+        runfolder.write_output_json(args.json, results)
     return 0
 
 

@@ -28,7 +28,8 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsError
 from jaxflow import paper
 
@@ -242,7 +243,7 @@ def bench_solver(args) -> dict:
     return result
 
 
-#: ``train``'s flow options and the ``flow_control.Settings`` field each one sets.
+#: ``train``'s flow options and the ``flow_settings.Settings`` field each one sets.
 TRAIN_FLOW_FIELDS = {
     "re": "re",
     "domain": "domain",
@@ -254,7 +255,7 @@ TRAIN_FLOW_FIELDS = {
 def train_settings(args):
     """The main job's settings (``experiments.flow_control.Settings``), checked with
     its flow before anything is computed; one :class:`SettingsError` line."""
-    from experiments.flow_control import Settings
+    from experiments.flow_settings import Settings
 
     if args.compare_episodes < 2:
         raise SettingsError(
@@ -342,7 +343,8 @@ def bench_train(args) -> dict:
     """
     import tempfile
 
-    from experiments.flow_control import read_metrics, run
+    from experiments.flow_control import run
+    from experiments.flow_records import read_metrics
 
     base = train_settings(args)
 
@@ -583,7 +585,7 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     with cli.errors(_chosen(parser, args.what)):
-        runs.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.json, "--json")
         if args.what in ("solver", "breakdown", "env"):
             _flow(args)  # a flow the options cannot build is refused here
         if args.what == "solver":
@@ -614,7 +616,7 @@ def main(argv=None):
 
             bench_td3.check(args)
             result = bench_td3.run(args)
-        runs.write_output_json(args.json, result)
+        runfolder.write_output_json(args.json, result)
     return result
 
 

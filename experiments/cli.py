@@ -26,7 +26,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
-from experiments import runs
+from agents import runfolder
 from experiments.settings import SettingsError
 from jaxflow import config, paper
 
@@ -37,7 +37,7 @@ MIN_CELLS_PER_D = 8
 
 #: The module docstring as written, and every option's default (agents.runfolder's,
 #: the one ``--help`` of every command, agents.serve's too).
-HelpFormatter = runs.HelpFormatter
+HelpFormatter = runfolder.HelpFormatter
 
 
 def make_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
@@ -363,7 +363,7 @@ def start_distributed(args) -> bool:
     except (RuntimeError, ValueError) as err:
         shown = ", ".join(f"{k}={v!r}" for k, v in kwargs.items())
         line = str(err).strip().splitlines()
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"jax.distributed.initialize({shown}) failed: "
             f"{line[0] if line else type(err).__name__}"
         ) from None
@@ -582,7 +582,7 @@ def user_errors() -> tuple[type[BaseException], ...]:
     """The exceptions that mean bad input, reported as one line."""
     from jaxflow.wake import CacheError
 
-    return (runs.RunError, SettingsError, CacheError)
+    return (runfolder.RunError, SettingsError, CacheError)
 
 
 def fail(parser: argparse.ArgumentParser, err) -> None:
@@ -612,7 +612,7 @@ class Prepared:
     settings: object
     path: pathlib.Path
     resumed: bool
-    run: runs.Run | None = None  # the stored run on --resume; set by start() too
+    run: runfolder.Run | None = None  # the stored run on --resume; set by start() too
 
     def start(
         self,
@@ -620,19 +620,19 @@ class Prepared:
         total: int | None = None,
         unit: str = "episodes",
         extra: dict | None = None,
-    ) -> runs.Run:
+    ) -> runfolder.Run:
         """Write the manifest (new) or take the stored run over (resume); the last
         step before computing. With several processes every one has made its checks
-        before the first one writes (``runs.all_checked``), and only it writes."""
-        runs.all_checked(f"{self.command} {self.path}")
+        before the first one writes (``runfolder.all_checked``), and only it writes."""
+        runfolder.all_checked(f"{self.command} {self.path}")
         if self.resumed:
             if extra:
-                self.run.manifest.update(runs._json_value(extra))
+                self.run.manifest.update(runfolder.json_value(extra))
             if total is not None:
                 self.run.state["total"] = total
-            runs.mark_resumed(self.run)
+            runfolder.mark_resumed(self.run)
             return self.run
-        self.run = runs.create(
+        self.run = runfolder.create(
             self.path,
             self.command,
             settings=_settings_dict(self.settings),
@@ -684,24 +684,26 @@ def prepare(
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     start_distributed(args)  # before anything touches jax's devices
-    typed = runs.typed_options(parser, argv)
+    typed = runfolder.typed_options(parser, argv)
     resume = getattr(args, "resume", None)
     run_dir = getattr(args, "run_dir", None)
     if resume is not None and run_dir is not None:
         if pathlib.Path(resume).resolve() != pathlib.Path(run_dir).resolve():
-            raise runs.RunError("give --resume DIR or --run-dir DIR, not two folders")
+            raise runfolder.RunError(
+                "give --resume DIR or --run-dir DIR, not two folders"
+            )
     for dest in outputs:
-        flag = runs.option_flag(parser, dest)
-        runs.check_output_file(getattr(args, dest, None), flag)
+        flag = runfolder.option_flag(parser, dest)
+        runfolder.check_output_file(getattr(args, dest, None), flag)
     stored = None
     if resume is not None:
-        stored = runs.open_resume(resume, command)
-        args = runs.check_resume_options(
+        stored = runfolder.open_resume(resume, command)
+        args = runfolder.check_resume_options(
             parser, stored, args, typed, free=(*free, *DISTRIBUTED_OPTIONS)
         )
     settings = build(args) if build is not None else None
     if stored is not None:
-        runs.check_settings_match(stored, _settings_dict(settings))
+        runfolder.check_settings_match(stored, _settings_dict(settings))
         path = pathlib.Path(resume)
     else:
         if run_dir is None:
@@ -710,7 +712,7 @@ def prepare(
                 if default_dir is not None
                 else default_run_dir(command.rsplit(".", 1)[-1])
             )
-        path = runs.check_new(run_dir, command)
+        path = runfolder.check_new(run_dir, command)
     return Prepared(
         command=command,
         args=args,

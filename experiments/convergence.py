@@ -33,9 +33,10 @@ import json
 import pathlib
 import sys
 
-from experiments import cli, runs, simulate
+from agents import runfolder
+from experiments import cli, simulate
 from experiments.settings import SettingsBase, SettingsError
-from jaxflow import validate
+from jaxflow import files, validate
 
 COMMAND = "experiments.convergence"
 RESULT = "convergence.json"
@@ -207,7 +208,7 @@ def run_study(prep: cli.Prepared) -> dict:
                 results[n] = run.require(name, reader=_read_point(n))
             else:
                 results[n] = simulate.run(s.point(n), progress=not args.no_progress)
-                runs.atomic_write_text(
+                files.atomic_write(
                     run.file(name), json.dumps(results[n], indent=2)
                 )
                 print(f"{n} cells/D done", file=sys.stderr, flush=True)
@@ -217,7 +218,7 @@ def run_study(prep: cli.Prepared) -> dict:
         out.update(re=s.re, t_end=s.t_end, t_average=s.t_average,
                    average_from=s.t_end - s.t_average,
                    immersion=results[s.cells_per_d[0]]["config"]["immersion"])
-        runs.atomic_write_text(run.file(RESULT), json.dumps(out, indent=2))
+        files.atomic_write(run.file(RESULT), json.dumps(out, indent=2))
         run.finish()
     print(f"single cylinder, Re {s.re:g}, {out['immersion']}, mean over "
           f"t = {s.t_end - s.t_average:g}-{s.t_end:g}")
@@ -242,7 +243,7 @@ def main(argv=None) -> dict:
         prep = cli.prepare(parser, argv, COMMAND, build=build_settings,
                            default_dir=default_dir, outputs=("json",))
         out = run_study(prep)
-        runs.write_output_json(prep.args.json, out)
+        runfolder.write_output_json(prep.args.json, out)
     return out
 
 

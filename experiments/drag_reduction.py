@@ -25,7 +25,7 @@ All seeds train as one vmapped program (sharded over the devices when there are
 several, and over several processes with ``--coordinator HOST:PORT --num-processes N
 --process-id I``, or ``--distributed`` under a scheduler jax knows, SLURM; the first
 process writes the run folder); the run folder (one run protocol,
-``experiments.runs``) holds the manifest config.json, metrics.csv, traces/, the
+``agents.runfolder``) holds the manifest config.json, metrics.csv, traces/, the
 checkpoint of every episode, summary.json and the figures. A killed run continues
 bit for bit with ``--resume RUN_DIR`` (options typed beside it must equal the stored
 ones; a finished run has its summary and figures rewritten, nothing computed).
@@ -39,7 +39,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli, flow_settings
 from experiments.flow_settings import FILTER_STARTS
 from jaxflow import paper
 
@@ -220,7 +221,8 @@ def check_before_computing(settings, args) -> None:
     do not split evenly over the devices (of every process)."""
     import jax
 
-    from experiments.flow_control import SettingsError, find_reference
+    from experiments.flow_reference import find_reference
+    from experiments.settings import SettingsError
 
     settings.check_memory()
     find_reference(settings, args.reference)
@@ -233,7 +235,8 @@ def check_before_computing(settings, args) -> None:
 
 
 def settings_from_args(args):
-    from experiments.flow_control import Settings, SettingsError
+    from experiments.flow_settings import Settings
+    from experiments.settings import SettingsError
 
     if args.case is not None and (args.reward is not None or args.filter is not None):
         raise SettingsError(
@@ -279,7 +282,7 @@ def main(
         run = prep.start(
             total=settings.episodes,
             unit="episodes",
-            extra=flow_control.manifest_extra(settings),
+            extra=flow_settings.manifest_extra(settings),
         )
         results = flow_control.run(
             settings,
@@ -288,8 +291,8 @@ def main(
             reference=args.reference,
             stop_after=args.stop_after,
         )
-        runs.write_output_json(args.json, results)
-    if not runs.writes_here():  # several processes: the first one reports
+        runfolder.write_output_json(args.json, results)
+    if not runfolder.writes_here():  # several processes: the first one reports
         return 0
     (describe or print_summary)(results)
     if results["episodes_done"] < settings.episodes:

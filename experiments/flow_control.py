@@ -4,7 +4,7 @@ The library behind ``python -m experiments.drag_reduction``,
 ``python -m experiments.power_gain`` and ``python -m experiments.kalman_ablation``
 (Fan et al., arXiv 2003.03419, Sec. 3): it turns a frozen :class:`Settings` into the
 environment, the TD3 agent and the trainer of ``agents.trainer``, runs the trainer's
-host loop, and writes the run folder (``experiments.runs``, the one run protocol):
+host loop, and writes the run folder (``agents.runfolder``, the one run protocol):
 
 * ``config.json``: the manifest (command, every option and setting, the numerics'
   scheme, packages, devices, the flow and task, and the state: running, finished or
@@ -22,8 +22,7 @@ host loop, and writes the run folder (``experiments.runs``, the one run protocol
 ``resume=True`` to continue one); the CLIs are thin layers on it.
 
 This module holds the run (the folder, the resume, the training loop, the summary of
-a finished run); the concepts it runs live beside it, and every name of theirs is
-importable from here too:
+a finished run); the concepts it runs live beside it:
 
 * ``experiments.flow_settings``: :class:`Settings` and what a manifest records of them;
 * ``experiments.flow_experiment``: :class:`Experiment`, the environment, agent and
@@ -45,109 +44,34 @@ import time
 
 import numpy as np
 
-from experiments import runs
+from agents import runfolder
 from experiments.flow_experiment import (
     Experiment,
     action_times,
-    env_params,
-    td3_params,
 )
-from experiments.flow_progress import ProgressBar, total_actions
+from experiments.flow_progress import ProgressBar
 from experiments.flow_records import (
-    EVAL_METRICS,
-    METRICS,
-    STATS,
-    _atomic_text,
     episode_stats,
     evaluation_stats,
     history_template,
-    late_mask,
     read_metrics,
     summarise,
     write_metrics,
-    write_rows,
     write_trace,
 )
 from experiments.flow_reference import (
-    REFERENCE_KEYS,
-    REFERENCE_POINTS,
-    STATIC_SOURCE,
-    WAKE_DESC,
-    check_reference,
-    find_reference,
-    reference_label,
     resolve_reference,
     static_points,
     static_reference,
-    sweep_reference,
 )
 from experiments.flow_settings import (
-    CHUNK_BUDGET_S,
-    DRAG_COMMAND,
-    OPTION_OF,
-    PAPER_CELLS,
-    POWER_COMMAND,
-    STEP_COST_S,
     Settings,
     manifest_extra,
     options_of,
 )
 from experiments.settings import SettingsError, require
-from jaxflow import validate
-from jaxflow.envs.cylinders import CASES, FILTERS, PRESETS, REWARDS
+from jaxflow import files, validate
 
-__all__ = [
-    "CASES",
-    "CHUNK_BUDGET_S",
-    "DRAG_COMMAND",
-    "EVAL_METRICS",
-    "FILTERS",
-    "METRICS",
-    "OPTION_OF",
-    "PAPER_CELLS",
-    "POWER_COMMAND",
-    "PRESETS",
-    "REFERENCE_KEYS",
-    "REFERENCE_POINTS",
-    "REWARDS",
-    "SNAPSHOT_EPISODES",
-    "STATIC_SOURCE",
-    "STATS",
-    "STEP_COST_S",
-    "WAKE_DESC",
-    "Experiment",
-    "ProgressBar",
-    "RunRecord",
-    "Settings",
-    "SettingsError",
-    "action_times",
-    "check_reference",
-    "check_stored",
-    "env_params",
-    "episode_stats",
-    "evaluation_stats",
-    "find_reference",
-    "history_template",
-    "late_mask",
-    "manifest_extra",
-    "options_of",
-    "read_metrics",
-    "reference_label",
-    "resolve_reference",
-    "run",
-    "static_points",
-    "static_reference",
-    "summarise",
-    "sweep_reference",
-    "td3_params",
-    "total_actions",
-    "write_metrics",
-    "write_rows",
-    "write_trace",
-]
-
-#: The progress bar's name before it moved to ``experiments.flow_progress``.
-_ProgressBar = ProgressBar
 #: Snapshots of the flow at the end of these episodes (Fan et al., Fig. 5b).
 SNAPSHOT_EPISODES = (1, 3, 10, 40)
 
@@ -173,12 +97,12 @@ def _read_checkpoint(path: pathlib.Path) -> dict:
     return raw
 
 
-def check_stored(run: runs.Run, settings: Settings) -> dict | None:
+def check_stored(run: runfolder.Run, settings: Settings) -> dict | None:
     """Before a resume computes anything: the checkpoint and the metrics the manifest
     says are there, readable, and at least as far as the manifest records. Returns
     the raw checkpoint, or None when no episode was done (a run killed before its
     first checkpoint starts from the beginning). Every problem is one
-    ``runs.RunError`` line naming the file."""
+    ``runfolder.RunError`` line naming the file."""
     from agents import checkpoint
 
     if run.done == 0 and not run.file(checkpoint.FILENAME).is_file():
@@ -186,13 +110,13 @@ def check_stored(run: runs.Run, settings: Settings) -> dict | None:
     raw = run.require(checkpoint.FILENAME, reader=_read_checkpoint)
     episode = int(np.asarray(raw["episode"]))
     if episode < run.done:
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"--resume {run.path}: the manifest records {run.done} episodes done but "
             f"{run.file(checkpoint.FILENAME)} holds {episode}; restore it or start a "
             "new run"
         )
     if episode > settings.episodes:
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"--resume {run.path}: {run.file(checkpoint.FILENAME)} holds {episode} "
             f"episodes, more than the run's {settings.episodes}"
         )
@@ -205,7 +129,7 @@ def _run_path(run_dir) -> pathlib.Path:
     if isinstance(run_dir, bool) or not isinstance(run_dir, str | os.PathLike):
         raise SettingsError(
             "run(): run_dir must be a folder path (str or pathlib.Path) or an "
-            f"experiments.runs.Run, got {type(run_dir).__name__}"
+            f"agents.runfolder.Run, got {type(run_dir).__name__}"
         )
     if str(run_dir).strip() == "":
         raise SettingsError(
@@ -214,9 +138,9 @@ def _run_path(run_dir) -> pathlib.Path:
     return pathlib.Path(run_dir)
 
 
-def _match(run: runs.Run, settings: Settings) -> None:
+def _match(run: runfolder.Run, settings: Settings) -> None:
     """A resume through :func:`run` must be given the stored settings."""
-    stored, now = run.settings, runs._json_value(settings.to_dict())
+    stored, now = run.settings, runfolder.json_value(settings.to_dict())
     for k in sorted(set(stored) | set(now)):
         if stored.get(k) != now.get(k):
             raise SettingsError(
@@ -238,7 +162,7 @@ def run(
 ) -> dict:
     """Train as ``settings`` say, writing the run folder; return the results dict.
 
-    ``run_dir`` is a folder path or a ``runs.Run`` (what a command's
+    ``run_dir`` is a folder path or a ``runfolder.Run`` (what a command's
     ``cli.prepare(...).start()`` gives). A path: a new run (the folder must be absent
     or empty), or with ``resume`` the run in it continued bit for bit as if it had
     never stopped (its settings must be ``settings``; a finished run has its summary
@@ -268,7 +192,7 @@ def run(
     progress = progress and jax.process_index() == 0  # one bar for several processes
     command = command or settings.command
     raw = None
-    if isinstance(run_dir, runs.Run):
+    if isinstance(run_dir, runfolder.Run):
         the_run = run_dir
         with the_run:
             settings.check_memory()
@@ -280,19 +204,20 @@ def run(
         settings.check_memory()
         check_cache_dir(cache)
         if resume:
-            the_run = runs.open_resume(path, command)
+            the_run = runfolder.open_resume(path, command)
             _match(the_run, settings)
             if reference is None:  # the run's own, as stored
                 reference = the_run.options.get("reference")
             ref = resolve_reference(settings, reference)
             raw = check_stored(the_run, settings)
-            runs.all_checked(f"{command} {path}")  # before the first process writes
-            runs.mark_resumed(the_run)
+            # before the first process writes
+            runfolder.all_checked(f"{command} {path}")
+            runfolder.mark_resumed(the_run)
         else:
             ref = resolve_reference(settings, reference)
-            runs.check_new(path, command)
-            runs.all_checked(f"{command} {path}")
-            the_run = runs.create(
+            runfolder.check_new(path, command)
+            runfolder.all_checked(f"{command} {path}")
+            the_run = runfolder.create(
                 path,
                 command,
                 settings=settings.to_dict(),
@@ -425,7 +350,7 @@ def _report(settings, run, raw, ref, reference, progress, cache) -> dict:
         flush=True,
     )
     if "env_params" not in run.manifest:
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"--resume {run.path}: the manifest records no env_params; start a new run"
         )
     record = RunRecord(
@@ -454,17 +379,17 @@ def _results(settings, run, state, ref, wall, record, times, notes) -> dict:
     results["summary_json"] = str(run.path / "summary.json")
     if jax.process_index() != 0:
         return results
-    _atomic_text(run.path / "summary.json", json.dumps(results, indent=2))
+    files.atomic_write(run.path / "summary.json", json.dumps(results, indent=2))
     from experiments import flow_control_plots as figs
 
     results["figures"] = [
         str(p) for p in figs.all_figures(run.path, settings, times, ref, record.cd0)
     ]
-    _atomic_text(run.path / "summary.json", json.dumps(results, indent=2))
+    files.atomic_write(run.path / "summary.json", json.dumps(results, indent=2))
     return results
 
 
-def _restore(run: runs.Run, raw: dict, template: dict) -> dict:
+def _restore(run: runfolder.Run, raw: dict, template: dict) -> dict:
     """The checkpointed state; metrics columns added since the run was written (the
     evaluation's late window, say) are filled with NaN for its finished episodes (their
     other records are untouched)."""
@@ -480,7 +405,7 @@ def _restore(run: runs.Run, raw: dict, template: dict) -> dict:
         state = restore_state(run.path, template)
     except ValueError as err:
         line = str(err).strip().splitlines()
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"--resume {run.path}: {run.file(checkpoint.FILENAME)} does not fit "
             f"these settings ({line[0][:160] if line else type(err).__name__})"
         ) from None

@@ -16,7 +16,7 @@ Episode axes carry whole episodes only.
 
 Everything is read back from the run folder (``metrics.csv``, ``traces/``), so a
 figure can be redrawn from a finished run without the training state. ``settings``
-is the run's ``flow_control.Settings`` (the tank's runs give their own settings with
+is the run's ``flow_settings.Settings`` (the tank's runs give their own settings with
 the fields the figures read: ``preset``, ``reward``, ``filter``, ``one_action``,
 ``eps_max``, ``t_start``).
 """

@@ -12,11 +12,12 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import pathlib
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from jaxflow import files
 
 if TYPE_CHECKING:
     from experiments.flow_experiment import Experiment
@@ -97,12 +98,6 @@ def evaluation_stats(evaluation: dict, times: np.ndarray, t_late: float) -> dict
     return out
 
 
-def _atomic_text(path: pathlib.Path, text: str) -> None:
-    from agents.checkpoint import atomic_write
-
-    atomic_write(pathlib.Path(path), text.encode())
-
-
 def write_metrics(path: pathlib.Path, history: dict, done: int) -> None:
     """``metrics.csv``: one row per finished episode and seed."""
     buf = io.StringIO()
@@ -112,7 +107,7 @@ def write_metrics(path: pathlib.Path, history: dict, done: int) -> None:
     for e in range(done):
         for s in range(n_seeds):
             w.writerow([e + 1, s, *(f"{history[k][e, s]:.7g}" for k in METRICS)])
-    _atomic_text(path, buf.getvalue())
+    files.atomic_write(path, buf.getvalue())
 
 
 def write_rows(path: pathlib.Path, rows: list[dict]) -> None:
@@ -121,7 +116,7 @@ def write_rows(path: pathlib.Path, rows: list[dict]) -> None:
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()
     w.writerows(rows)
-    _atomic_text(path, buf.getvalue())
+    files.atomic_write(path, buf.getvalue())
 
 
 def read_metrics(path: pathlib.Path) -> list[dict]:
@@ -159,10 +154,7 @@ def write_trace(directory: pathlib.Path, episode: int, times, logs, evaluation=N
             eval_cl=np.asarray(ev["cl"])[:, 0],
             eval_eps=np.asarray(ev["eps"])[:, 0],
         )
-    path = directory / f"episode_{episode:03d}.npz"
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    files.atomic_npz(directory / f"episode_{episode:03d}.npz", arrays, compressed=True)
 
 
 def _listed(x: np.ndarray) -> list:

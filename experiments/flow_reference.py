@@ -17,9 +17,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from experiments.flow_records import _atomic_text
 from experiments.settings import SettingsError
-from jaxflow import validate
+from jaxflow import files, validate
 
 if TYPE_CHECKING:
     from experiments.flow_experiment import Experiment
@@ -220,7 +219,7 @@ def static_points(
         "source": source,
     }
     if jax.process_index() == 0:
-        _atomic_text(path, json.dumps({"key": key, "reference": ref}, indent=2))
+        files.atomic_write(path, json.dumps({"key": key, "reference": ref}, indent=2))
     return ref
 
 

@@ -16,7 +16,8 @@ import os
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.cli import MIN_CELLS_PER_D
 from experiments.settings import SettingsBase, SettingsError
 from jaxflow import paper, validate
@@ -292,9 +293,9 @@ class Settings(SettingsBase):
         return float(self.seeds * per_seed), what
 
     def check_memory(self) -> None:
-        """Refuse (``runs.RunError``, with the numbers) a run that needs more memory
+        """Refuse (``RunError``, with the numbers) a run that needs more memory
         than the machine has, before anything is allocated."""
-        runs.check_memory(*self.memory())
+        runfolder.check_memory(*self.memory())
 
     def auto_chunk(self, n_actions: int, steps_per_action: int) -> int:
         """Actions per compiled call: about ``CHUNK_BUDGET_S`` of solver work for all

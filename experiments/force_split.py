@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import math
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsError
 from jaxflow import paper
 
@@ -213,10 +214,10 @@ def main(argv=None) -> list[dict]:
     parser = build_parser()
     with cli.errors(parser):
         args = parser.parse_args(argv)
-        runs.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.json, "--json")
         points = plan(args)
         rows = measure(points, args)
-        runs.write_output_json(args.json, {"args": vars(args), "rows": rows})
+        runfolder.write_output_json(args.json, {"args": vars(args), "rows": rows})
     return rows
 
 

@@ -7,7 +7,7 @@ by the solver's gradient.
     python -m experiments.gradient_control policy --resume runs/gradient-policy-...
 
 Each subcommand writes a run folder of its own (the one run protocol,
-``experiments.runs``): ``--run-dir DIR`` a new (absent or empty) folder,
+``agents.runfolder``): ``--run-dir DIR`` a new (absent or empty) folder,
 ``--resume DIR`` continues it (options typed beside it must equal the stored
 ones; a finished run only has its summary and figure rewritten), ``--json PATH``
 the summary as JSON. Every subcommand takes the flow options (``--preset``,
@@ -55,7 +55,8 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.gradient_policy import (
     COMMANDS,
     PolicySettings,
@@ -74,7 +75,7 @@ from experiments.gradient_policy import (
     windows_extra,
 )
 from experiments.settings import require
-from jaxflow import paper
+from jaxflow import files, paper
 from jaxflow.envs.cylinders import PRESETS
 
 PROG = "python -m experiments.gradient_control"
@@ -215,14 +216,14 @@ def options_for(what: str, settings, **extra) -> dict:
     if "learning_rate" in fields:
         options["lr"] = fields["learning_rate"]
     options.update(extra)
-    return runs._json_value(options)
+    return runfolder.json_value(options)
 
 
 # -- static ---------------------------------------------------------------------------
 
 
 def _sweep(flow, path=None) -> tuple[dict, list[dict]] | None:
-    """The static sweep of the same flow (``flow_control.sweep_reference``): its
+    """The static sweep of the same flow (``flow_reference.sweep_reference``): its
     summary with its window (``t_settle``, ``t_average``), and its table; a bad one
     is one :class:`RunError` line, before any computing."""
     from experiments.static_sweep import read_table
@@ -232,7 +233,8 @@ def _sweep(flow, path=None) -> tuple[dict, list[dict]] | None:
         return None
     folder = pathlib.Path(summary["folder"])
     name = path or folder
-    config = runs.read_json(folder / "config.json", what=f"--reference {name}: config")
+    config = runfolder.read_json(folder / "config.json",
+        what=f"--reference {name}: config")
     window = {}
     for key in ("t_settle", "t_average"):
         for where in (summary, config, config.get("settings") or {},
@@ -241,7 +243,7 @@ def _sweep(flow, path=None) -> tuple[dict, list[dict]] | None:
                 window[key] = float(where[key])
                 break
         else:
-            raise runs.RunError(f"--reference {name}: the sweep records no {key}")
+            raise runfolder.RunError(f"--reference {name}: the sweep records no {key}")
     try:
         rows = read_table(folder / "table.csv")
         missing = sorted({c for r in rows for c in ("eps1", "eps2", "cd_mean")
@@ -249,10 +251,10 @@ def _sweep(flow, path=None) -> tuple[dict, list[dict]] | None:
         if missing:
             raise KeyError(", ".join(missing))
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise runs.RunError(f"--reference {name}: {folder / 'table.csv'} is "
+        raise runfolder.RunError(f"--reference {name}: {folder / 'table.csv'} is "
                             f"unreadable ({type(err).__name__})") from None
     if not rows:
-        raise runs.RunError(f"--reference {name}: {folder / 'table.csv'} holds no "
+        raise runfolder.RunError(f"--reference {name}: {folder / 'table.csv'} holds no "
                             "points")
     return {**config, **summary, **window}, rows
 
@@ -339,7 +341,7 @@ def run_static(settings: StaticSettings, run_dir, *, reference=None,
                        progress=progress)
 
 
-def descend(run: runs.Run, settings: StaticSettings, *, finished: bool, sweep,
+def descend(run: runfolder.Run, settings: StaticSettings, *, finished: bool, sweep,
             progress: bool = True) -> dict:
     """The computing of :func:`run_static` in an opened run folder."""
     from experiments.flow_records import write_rows
@@ -388,7 +390,7 @@ def descend(run: runs.Run, settings: StaticSettings, *, finished: bool, sweep,
             "solver_steps": len(rows) * steps_per_point,
             "points_169_solver_steps": 169 * steps_per_point,
         }
-    runs.atomic_write_text(run_dir / "summary.json",
+    files.atomic_write(run_dir / "summary.json",
                            json.dumps(summary, indent=2))
     fig = _figure(run_dir / "gradient_static.png", records, sweep, settings.eps_max,
                   f"static optimum by gradient, {flow.name}")
@@ -427,7 +429,7 @@ def _descend(run, settings, flow, stored, n_settle, n_average, n_steps, t_forwar
             r = stored[i]
             if np.max(np.abs(np.asarray(eps, np.float64) - [r["eps1"], r["eps2"]])) \
                     > 1e-6:
-                raise runs.RunError(
+                raise runfolder.RunError(
                     f"--resume {run.path}: iteration {i + 1} of metrics.csv is at eps "
                     f"({r['eps1']:g}, {r['eps2']:g}) but the replayed descent reaches "
                     f"{np.asarray(eps).tolist()}; start a new run")
@@ -574,7 +576,7 @@ def main(argv=None) -> int:
             summary = {"settings": s.to_dict(), "rows": rows, "run_dir": str(run.path)}
             _print_windows(rows)
             print(f"run folder {run.path}")
-        runs.write_output_json(args.json, summary)
+        runfolder.write_output_json(args.json, summary)
     return 0
 
 

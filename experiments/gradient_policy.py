@@ -10,7 +10,7 @@ main job's and compares with a TD3 run folder (``experiments.drag_reduction``) a
 static sweep; :func:`run_windows` measures the gradient's norm and agreement against
 the window length.
 
-Both follow the one run protocol (``experiments.runs``): a new run takes an absent or
+Both follow the one run protocol (``agents.runfolder``): a new run takes an absent or
 empty folder, ``resume=True`` continues the folder's run (of the same command, with
 the same settings) from its checkpoint or table, and every input that can be checked
 (the settings, the TD3 folder, the sweep, the wake cache) is checked before anything
@@ -30,7 +30,6 @@ must divide the control interval for the commands that act.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import math
 import os
@@ -39,11 +38,12 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.flow_records import read_metrics, write_rows
 from experiments.flow_reference import sweep_reference
 from experiments.settings import SettingsBase, SettingsError, require
-from jaxflow import paper, validate
+from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 #: Mean drag is measured over t >= t_start + LATE (the main job's criterion), or over
@@ -308,7 +308,7 @@ def first_at(values, threshold: float) -> int | None:
 
 
 def sweep_summary(flow, path=None) -> dict | None:
-    """``flow_control.sweep_reference`` with its errors as one :class:`RunError`
+    """``flow_reference.sweep_reference`` with its errors as one :class:`RunError`
     line naming ``--reference`` (no summary there, another flow, an unreadable or
     incomplete summary): checked before any computing."""
     try:
@@ -324,7 +324,7 @@ def sweep_summary(flow, path=None) -> dict | None:
             text = f"its summary.json lacks {text} (not a sweep's summary)"
         if not text.startswith(("--reference", "static sweep")):
             text = f"--reference {path or f'runs/sweep-{flow.name}'}: {text}"
-        raise runs.RunError(text) from None
+        raise runfolder.RunError(text) from None
     return s
 
 
@@ -359,37 +359,40 @@ def check_td3(path, flag: str = "--td3") -> TD3Run:
     whose manifest names ``experiments.drag_reduction``, with a readable summary and
     a metrics table of at least one episode. Nothing in it is written."""
     if path is None or str(path).strip() == "":
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"{flag}: an empty path; name a run folder of {TD3_COMMAND}")
     folder = pathlib.Path(path)
     if not folder.is_dir():
-        raise runs.RunError(f"{flag} {folder}: no such folder")
-    manifest = runs.read_json(folder / runs.MANIFEST, what=f"{flag} {folder}: manifest")
+        raise runfolder.RunError(f"{flag} {folder}: no such folder")
+    manifest = runfolder.read_json(folder / runfolder.MANIFEST,
+        what=f"{flag} {folder}: manifest")
     made_by = manifest.get("command")
     if made_by != TD3_COMMAND:
         what = (f"a run of {made_by}" if made_by else
                 "a folder whose manifest names no command (made before the run "
                 "protocol, or not a run folder)")
-        raise runs.RunError(f"{flag} {folder}: that folder is {what}, not a run of "
-                            f"{TD3_COMMAND}")
-    summary = runs.read_json(folder / "summary.json", what=f"{flag} {folder}: summary")
+        raise runfolder.RunError(
+            f"{flag} {folder}: that folder is {what}, not a run of {TD3_COMMAND}")
+    summary = runfolder.read_json(folder / "summary.json",
+        what=f"{flag} {folder}: summary")
     done = summary.get("episodes_done")
     if isinstance(done, bool) or not isinstance(done, int) or done < 1:
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"{flag} {folder}: {folder / 'summary.json'} is not a main-job summary "
             f"(episodes_done is {done!r})")
     metrics = folder / "metrics.csv"
     if not metrics.is_file():
-        raise runs.RunError(f"{flag} {folder}: {metrics} is missing (no episode done)")
+        raise runfolder.RunError(
+            f"{flag} {folder}: {metrics} is missing (no episode done)")
     try:
         rows = read_metrics(metrics)
         missing = [c for c in TD3_COLUMNS if rows and c not in rows[0]]
     except (OSError, ValueError, TypeError) as err:
-        raise runs.RunError(f"{flag} {folder}: {metrics} is unreadable "
+        raise runfolder.RunError(f"{flag} {folder}: {metrics} is unreadable "
                             f"({type(err).__name__})") from None
     if not rows or missing:
         why = "holds no episode" if not rows else f"lacks the columns {missing}"
-        raise runs.RunError(f"{flag} {folder}: {metrics} {why}")
+        raise runfolder.RunError(f"{flag} {folder}: {metrics} {why}")
     return TD3Run(folder, manifest, summary, rows)
 
 
@@ -443,19 +446,19 @@ def check_run_dir_arg(run_dir, what: str) -> pathlib.Path:
     return pathlib.Path(run_dir)
 
 
-def check_flow_match(run: runs.Run, flow) -> None:
+def check_flow_match(run: runfolder.Run, flow) -> None:
     """A resumed run must build the flow it was made with (a default time step that
     changed between versions would otherwise change it)."""
     stored = run.manifest.get("flow")
-    now = json.loads(json.dumps(runs._json_value(flow.to_dict())))
+    now = json.loads(json.dumps(runfolder.json_value(flow.to_dict())))
     if stored is not None and stored != now:
         diff = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"--resume {run.path}: this version builds another flow from the stored "
             f"options (differing: {', '.join(diff)}); start a new run")
 
 
-def check_stored(what: str, run: runs.Run) -> None:
+def check_stored(what: str, run: runfolder.Run) -> None:
     """A resumed run's files, read before anything is computed: each one a resume of
     ``what`` reads must parse (a truncated checkpoint or table is one line naming
     it)."""
@@ -480,24 +483,24 @@ def check_stored(what: str, run: runs.Run) -> None:
 
 
 def open_run(run_dir, what: str, settings, *, resume: bool, options: dict,
-             total: int, unit: str, extra: dict) -> tuple[runs.Run, bool]:
+             total: int, unit: str, extra: dict) -> tuple[runfolder.Run, bool]:
     """A run folder for a Python call: created (absent or empty folder), or with
     ``resume`` the stored run of the same command and settings taken over. Returns the
     run and whether it was finished already."""
     command = COMMANDS[what]
     if not resume:
-        run = runs.create(run_dir, command, settings=settings.to_dict(),
+        run = runfolder.create(run_dir, command, settings=settings.to_dict(),
                           options=options, total=total, unit=unit, extra=extra)
         return run, False
-    run = runs.open_resume(run_dir, command)
-    runs.check_settings_match(run, settings.to_dict())
+    run = runfolder.open_resume(run_dir, command)
+    runfolder.check_settings_match(run, settings.to_dict())
     if "flow" in extra:
         check_flow_match(run, settings.flow())
     check_stored(what, run)
     finished = run.finished
-    run.manifest.update(runs._json_value(extra))
+    run.manifest.update(runfolder.json_value(extra))
     run.state["total"] = total
-    runs.mark_resumed(run)
+    runfolder.mark_resumed(run)
     return run, finished
 
 
@@ -507,16 +510,9 @@ def _options(what: str, settings, **extra) -> dict:
     return options_for(what, settings, **extra)
 
 
-def _atomic_npz(path: pathlib.Path, arrays: dict) -> None:
-    from agents.checkpoint import atomic_write
-
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write(path, buf.getvalue())
-
 
 def _atomic_json(path: pathlib.Path, data) -> None:
-    runs.atomic_write_text(path, json.dumps(runs._json_value(data), indent=2))
+    files.atomic_write(path, json.dumps(runfolder.json_value(data), indent=2))
 
 
 # -- the policy ----------------------------------------------------------------------
@@ -570,7 +566,7 @@ def reference_of(settings, path=None) -> dict | None:
     return reference(settings.flow(), path)
 
 
-def train_policy(run: runs.Run, settings: PolicySettings, *, finished: bool,
+def train_policy(run: runfolder.Run, settings: PolicySettings, *, finished: bool,
                  td3: TD3Run | None, ref: dict | None, progress: bool = True) -> dict:
     """The computing of :func:`run_policy` in an opened run folder (``run.done``
     episodes done: continued from the checkpoint; ``finished``: only the summary and
@@ -594,7 +590,7 @@ def train_policy(run: runs.Run, settings: PolicySettings, *, finished: bool,
     return summary
 
 
-def _train(run: runs.Run, settings: PolicySettings, task, progress: bool):
+def _train(run: runfolder.Run, settings: PolicySettings, task, progress: bool):
     import jax
 
     from agents import bptt as learner
@@ -617,7 +613,7 @@ def _train(run: runs.Run, settings: PolicySettings, task, progress: bool):
         state = type(state)(**saved)
         state = state._replace(episode=int(state.episode))
         if state.episode < run.done:
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {run_dir}: the manifest records {run.done} episodes done "
                 f"but the checkpoint holds {state.episode}; restore it or start a new "
                 "run")
@@ -626,7 +622,7 @@ def _train(run: runs.Run, settings: PolicySettings, task, progress: bool):
         episodes = [r for r in run.require("metrics.csv", reader=_read_rows)
                     if r["episode"] <= state.episode]
         if [r["episode"] for r in episodes] != list(range(1, state.episode + 1)):
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {run_dir}: {run_dir / 'metrics.csv'} holds episodes "
                 f"{[r['episode'] for r in episodes]}, the checkpoint "
                 f"{state.episode}; restore it or start a new run")
@@ -663,9 +659,9 @@ def _train(run: runs.Run, settings: PolicySettings, task, progress: bool):
             wall = time.perf_counter() - t0
             logs = {k: np.concatenate([r.logs[k] for r in results]) for k in
                     ("cd", "cl", "eps", "reward", "action")}
-            np.savez(run_dir / "traces" / f"episode_{state.episode:03d}.npz",
-                     t=task.t_start + task.action_dt * np.arange(1, task.n_actions + 1),
-                     **logs)
+            times = task.t_start + task.action_dt * np.arange(1, task.n_actions + 1)
+            files.atomic_npz(run_dir / "traces" / f"episode_{state.episode:03d}.npz",
+                             {"t": times, **logs})
             episodes.append({
                 "episode": state.episode,
                 "cd_all_mean": float(logs["cd"].mean()),
@@ -813,7 +809,7 @@ def _read_gradients(path) -> dict:
         return {int(name[1:]): np.asarray(data[name]) for name in data.files}
 
 
-def study_windows(run: runs.Run, settings: WindowsSettings, *, finished: bool,
+def study_windows(run: runfolder.Run, settings: WindowsSettings, *, finished: bool,
                   progress: bool = True) -> list[dict]:
     """The computing of :func:`run_windows` in an opened run folder."""
     run_dir = run.path
@@ -825,7 +821,7 @@ def study_windows(run: runs.Run, settings: WindowsSettings, *, finished: bool,
         grads = run.require("gradients.npz", reader=_read_gradients)
         done = [r["window"] for r in rows]
         if done != windows[: len(done)] or any(k not in grads for k in done):
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {run_dir}: windows_study.csv holds the windows {done} and "
                 f"gradients.npz {sorted(grads)}, not the first of {windows}; restore "
                 "them or start a new run")
@@ -878,7 +874,8 @@ def _gradients(run, settings, task, windows, rows, grads, progress):
         row = window_gradients(bptt_for, actor, points, [k], key, keep=grads)[0]
         row["window_t"] = k * task.action_dt
         rows.append(row)
-        _atomic_npz(run.path / "gradients.npz", {f"k{w}": g for w, g in grads.items()})
+        files.atomic_npz(run.path / "gradients.npz",
+                         {f"k{w}": g for w, g in grads.items()})
         write_rows(run.path / "windows_study.csv", rows)
         run.progress(len(rows), files=WINDOWS_FILES)
         if progress:

@@ -27,9 +27,10 @@ import pathlib
 import sys
 import time
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsBase, SettingsError
-from jaxflow import paper, validate
+from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 COMMAND = "experiments.grid_study"
@@ -224,7 +225,7 @@ def run_study(prep: cli.Prepared) -> dict:
     if prep.resumed and (prep.run.done > 0 or path.is_file()):
         table = prep.run.require(TABLE, reader=_read_table)
         if len(table["rows"]) < prep.run.done:
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {prep.path}: the manifest records {prep.run.done} points "
                 f"done but {path} holds {len(table['rows'])}; restore it or start a "
                 "new run"
@@ -261,7 +262,7 @@ def run_study(prep: cli.Prepared) -> dict:
                            "wall_s": time.perf_counter() - t0}
                     table["rows"].append(row)
                     done.add((n, w, eps))
-                    runs.atomic_write_text(path, json.dumps(table, indent=2))
+                    files.atomic_write(path, json.dumps(table, indent=2))
                     run.progress(len(table["rows"]), files=[TABLE])
                     cd, cdp = row["cd"], row["cd_pressure"]
                     print(f"{s.preset} {cfg.immersion} {n} cells/D, band {w:g} cell, "
@@ -274,7 +275,7 @@ def run_study(prep: cli.Prepared) -> dict:
                           f"{row['main_strouhal']:.3f} ({row['wall_s']:.0f} s)",
                           flush=True)
         table["convergence"] = convergence(table["rows"])
-        runs.atomic_write_text(path, json.dumps(table, indent=2))
+        files.atomic_write(path, json.dumps(table, indent=2))
         run.finish()
     for c in table["convergence"]:
         cds = ", ".join(
@@ -293,7 +294,7 @@ def main(argv=None) -> dict:
         prep = cli.prepare(parser, argv, COMMAND, build=build_settings,
                            default_dir=default_dir, outputs=("json",))
         table = run_study(prep)
-        runs.write_output_json(prep.args.json, table)
+        runfolder.write_output_json(prep.args.json, table)
     return table
 
 

@@ -10,7 +10,7 @@ same reward, no filter) did worse, case III (-sgn(Cd) Cd^2, filtered) was slower
 the three cases run on the simulated flow with Gaussian noise of std ``--sensor-noise``
 added to the observed (Cd, Cl), one after the other.
 
-The run folder (one run protocol, ``experiments.runs``) belongs to this command and
+The run folder (one run protocol, ``agents.runfolder``) belongs to this command and
 holds one sub-run folder per case, ``case-I``, ``case-II``, ``case-III``: each a full
 run of the main job's library (a run folder of ``experiments.drag_reduction
 --case C``, its own manifest, checkpoint and figures). ``--resume DIR`` continues the
@@ -30,7 +30,9 @@ import sys
 
 import numpy as np
 
-from experiments import cli, drag_reduction, runs
+from agents import runfolder
+from experiments import cli, drag_reduction, flow_reference, flow_settings
+from jaxflow import files
 
 COMMAND = "experiments.kalman_ablation"
 CASE_ORDER = ("I", "II", "III")
@@ -55,7 +57,7 @@ def build_parser():
 def settings_from_args(args) -> dict:
     """The three cases' settings (as dicts, the manifest's ``settings``), checked
     with everything checkable before computing."""
-    from experiments.flow_control import Settings
+    from experiments.flow_settings import Settings
     from jaxflow.envs.cylinders import CASES
 
     cases = {}
@@ -70,7 +72,7 @@ def settings_from_args(args) -> dict:
 
 
 def cases_of(stored: dict) -> dict:
-    from experiments.flow_control import Settings
+    from experiments.flow_settings import Settings
 
     return {
         c: Settings.from_dict(stored[case_folder(c)], where=case_folder(c))
@@ -113,11 +115,10 @@ def table(out, target: float | None) -> list[dict]:
 def _reference(prep, settings, progress: bool) -> dict | None:
     """The sweep of the same flow, or its two points measured once in the ablation
     folder (``reference_points.json``) for all three cases."""
-    from experiments import flow_control
 
-    ref = flow_control.find_reference(settings, prep.args.reference)
+    ref = flow_reference.find_reference(settings, prep.args.reference)
     if ref is None:
-        ref = flow_control.static_points(
+        ref = flow_reference.static_points(
             settings,
             prep.path,
             progress=progress,
@@ -147,26 +148,28 @@ def main(argv=None) -> int:
         subs = {c: prep.path / case_folder(c) for c in CASE_ORDER}
         if prep.resumed:  # each case's own folder, checked before computing
             for c, folder in subs.items():
-                if (folder / runs.MANIFEST).is_file():
-                    sub = runs.open_resume(folder, flow_control.DRAG_COMMAND)
-                    runs.check_settings_match(sub, cases[c].to_dict())
+                if (folder / runfolder.MANIFEST).is_file():
+                    sub = runfolder.open_resume(folder, flow_settings.DRAG_COMMAND)
+                    runfolder.check_settings_match(sub, cases[c].to_dict())
                     flow_control.check_stored(sub, cases[c])
         # known before any process writes (a case folder another process has just
         # begun must not read as one to resume)
-        resumes = {c: (folder / runs.MANIFEST).is_file() for c, folder in subs.items()}
+        resumes = {
+            c: (folder / runfolder.MANIFEST).is_file() for c, folder in subs.items()
+        }
         progress = not args.no_progress
         run = prep.start(
             total=len(CASE_ORDER),
             unit="cases",
             extra={
-                **flow_control.manifest_extra(cases["I"]),
+                **flow_settings.manifest_extra(cases["I"]),
                 "cases": {c: case_folder(c) for c in CASE_ORDER},
             },
         )
         with run:
             ref = _reference(prep, cases["I"], progress)
             needed = [
-                n for n in [flow_control.REFERENCE_POINTS] if run.file(n).is_file()
+                n for n in [flow_reference.REFERENCE_POINTS] if run.file(n).is_file()
             ]
             for k, case in enumerate(CASE_ORDER):
                 folder = subs[case]
@@ -189,27 +192,26 @@ def main(argv=None) -> int:
                         f"--resume {prep.path}"
                     )
                     return 0
-                needed.append(f"{case_folder(case)}/{runs.MANIFEST}")
+                needed.append(f"{case_folder(case)}/{runfolder.MANIFEST}")
                 needed.append(f"{case_folder(case)}/metrics.csv")
                 run.progress(k + 1, files=needed)
             result = report(run, args, cases, ref)
             run.finish()
-        runs.write_output_json(args.json, result)
-    if runs.writes_here():  # several processes: the first one reports
+        runfolder.write_output_json(args.json, result)
+    if runfolder.writes_here():  # several processes: the first one reports
         print_table(result)
     return 0
 
 
-def report(run: runs.Run, args, cases: dict, ref) -> dict | None:
+def report(run: runfolder.Run, args, cases: dict, ref) -> dict | None:
     """The ablation's table (``ablation.json``) and figure (``ablation.png``); None
     in a process other than the first of several (it writes nothing)."""
     from experiments.flow_control_plots import compare_runs
-    from experiments.flow_records import _atomic_text
 
     target = None
     if ref is not None:
         target = ref["cd0"] - 0.95 * (ref["cd0"] - ref["best"]["cd"])
-    if not runs.writes_here():  # several processes: the first one reads and writes
+    if not runfolder.writes_here():  # several processes: the first one reads and writes
         return None
     rows = table(run.path, target)
     s = cases["I"]
@@ -237,7 +239,7 @@ def report(run: runs.Run, args, cases: dict, ref) -> dict | None:
         "run_dir": str(run.path),
         "figure": str(fig),
     }
-    _atomic_text(run.path / "ablation.json", json.dumps(result, indent=2))
+    files.atomic_write(run.path / "ablation.json", json.dumps(result, indent=2))
     return result
 
 

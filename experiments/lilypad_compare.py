@@ -26,7 +26,8 @@ import pathlib
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.momentum_balance import flow_config
 from experiments.settings import SettingsError
 from jaxflow import paper
@@ -220,7 +221,7 @@ def main(argv=None):
     parser = build_parser()
     with cli.errors(parser):
         args = parser.parse_args(argv)
-        runs.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.json, "--json")
         config, _ = check(args)
         from jaxflow.wake import check_cache_dir
 
@@ -235,7 +236,7 @@ def main(argv=None):
                 "centre-line u "
                 + ", ".join(f"{k}: {v:.3f}" for k, v in r["centreline_u_mean"].items())
             )
-        runs.write_output_json(args.json, result)
+        runfolder.write_output_json(args.json, result)
     return result
 
 

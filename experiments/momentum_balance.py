@@ -21,7 +21,8 @@ import math
 import sys
 import time
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsError
 from jaxflow import paper
 
@@ -214,7 +215,7 @@ def main(argv=None) -> dict:
     parser = build_parser()
     with cli.errors(parser):
         args = parser.parse_args(argv)
-        runs.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.json, "--json")
         config, cv, n_average = check(args)
         from jaxflow.wake import check_cache_dir
 
@@ -237,7 +238,7 @@ def main(argv=None) -> dict:
         )
         print(format_table(result))
         print(f"{result['wall_time_s']:.1f} s (compile included)")
-        runs.write_output_json(args.json, result)
+        runfolder.write_output_json(args.json, result)
     return result
 
 

@@ -35,8 +35,10 @@ import sys
 import time
 from collections.abc import Callable
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsError
+from jaxflow import files
 
 COMMAND = "experiments.reproduce"
 GENERATED = "RESULTS.generated.md"
@@ -171,7 +173,7 @@ def _cell(v) -> str:
 
 
 def _summary(folder: pathlib.Path) -> dict:
-    return runs.read_json(folder / "summary.json", what="summary")
+    return runfolder.read_json(folder / "summary.json", what="summary")
 
 
 # -- the studies' tables ---------------------------------------------------------------
@@ -323,7 +325,7 @@ def power_tables(folder: pathlib.Path, parts: list[Part]) -> str:
     sweep = folder.parent / "sweep-paper" / "sweep" / "summary.json"
     if not sweep.is_file():
         return text
-    sweep = runs.read_json(sweep, what="summary")
+    sweep = runfolder.read_json(sweep, what="summary")
     curve = sweep.get("eta_curve") or {}  # in the sweep-paper block too
     if sweep.get("cd0") is None or not curve.get("eps2"):  # no eps = 0 in the grid
         return text
@@ -694,7 +696,9 @@ def emulator(options: tuple[str, ...], timeout: float = 120.0):
         line = proc.stdout.readline() if sel.select(timeout) else ""
         sel.close()
         if not line.startswith(EMULATOR_BANNER):
-            raise runs.RunError(f"the tank emulator did not start ({line.strip()!r})")
+            raise runfolder.RunError(
+                f"the tank emulator did not start ({line.strip()!r})"
+            )
         yield line.split()[-1]
     finally:
         proc.terminate()
@@ -718,7 +722,7 @@ def tank_parts(small, _folder):
 
 
 def tank_tables(folder: pathlib.Path, parts: list[Part]) -> str:
-    study = runs.read_json(folder / parts[0].name / "study.json", what="study")
+    study = runfolder.read_json(folder / parts[0].name / "study.json", what="study")
     rows = []
     for r in study["rows"]:
         first = r.get("first_episode_reaching_95")
@@ -806,7 +810,7 @@ def folder_status(folder: pathlib.Path) -> str:
     """``new`` (absent or empty), ``finished``, or ``unfinished``."""
     if not folder.exists() or not any(folder.iterdir()):
         return "new"
-    manifest = runs.read_json(folder / runs.MANIFEST, what="manifest")
+    manifest = runfolder.read_json(folder / runfolder.MANIFEST, what="manifest")
     status = (manifest.get("state") or {}).get("status")
     return "finished" if status == "finished" else "unfinished"
 
@@ -822,7 +826,7 @@ def finished_run(*folders) -> pathlib.Path | None:
         try:
             if folder_status(folder) == "finished":
                 return folder
-        except (runs.RunError, OSError):
+        except (runfolder.RunError, OSError):
             continue
     return None
 
@@ -848,11 +852,11 @@ def run_part(folder: pathlib.Path, part: Part, *, progress: bool) -> None:
         except SystemExit as stop:
             code = stop.code
     if code not in (0, None) and not isinstance(code, dict):
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"{part.module} {' '.join(argv)} stopped with status {code}"
         )
     if folder_status(folder) != "finished":
-        raise runs.RunError(f"{folder}: the run did not finish")
+        raise runfolder.RunError(f"{folder}: the run did not finish")
 
 
 def machine() -> str:
@@ -993,7 +997,7 @@ def main(argv=None) -> int:
             outputs=("json", "into"),
         )
         if prep.args.into is not None and not prep.args.into.is_file():
-            raise runs.RunError(f"--into {prep.args.into}: no such file")
+            raise runfolder.RunError(f"--into {prep.args.into}: no such file")
         settings = prep.settings
         run = prep.start(total=len(settings.studies), unit="studies")
         progress = not prep.args.no_progress
@@ -1051,7 +1055,7 @@ def main(argv=None) -> int:
             f"{len(done)} studies in {total / 60:.1f} min; blocks in "
             f"{run.path / GENERATED}"
         )
-        runs.write_output_json(prep.args.json, {"wall_s": wall, "studies": done})
+        runfolder.write_output_json(prep.args.json, {"wall_s": wall, "studies": done})
     return 0
 
 
@@ -1090,14 +1094,14 @@ def write_generated(
     machines: dict | None = None,
 ) -> str:
     text = generated(run_dir, settings, wall, machines)
-    runs.atomic_write_text(run_dir / GENERATED, text)
+    files.atomic_write(run_dir / GENERATED, text)
     return text
 
 
 def write_into(path: pathlib.Path, text: str) -> None:
     """Replace ``path``'s blocks by those of ``text``; name the ones it lacks."""
     merged, missing = replace_blocks(path.read_text(), read_blocks(text))
-    runs.atomic_write_text(path, merged)
+    files.atomic_write(path, merged)
     if missing:
         print(
             f"{path}: no block for {', '.join(missing)} "
@@ -1108,14 +1112,15 @@ def write_into(path: pathlib.Path, text: str) -> None:
 def tables_from(args) -> int:
     """``--tables-from DIR``: the blocks of DIR's finished studies, read only."""
     folder = args.tables_from
-    manifest = runs.read_json(folder / runs.MANIFEST, what="reproduce manifest")
+    manifest = runfolder.read_json(folder / runfolder.MANIFEST,
+        what="reproduce manifest")
     if manifest.get("command") != COMMAND:
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"--tables-from {folder}: a run of {manifest.get('command')!r}, not of "
             f"{COMMAND}"
         )
     if args.into is not None and not args.into.is_file():
-        raise runs.RunError(f"--into {args.into}: no such file")
+        raise runfolder.RunError(f"--into {args.into}: no such file")
     stored = manifest.get("settings") or {}
     only = stored.get("only")
     settings = ReproduceSettings(
@@ -1125,11 +1130,11 @@ def tables_from(args) -> int:
     done = set(state.get("studies_done") or [])
     wall = {k: v for k, v in (state.get("wall_s") or {}).items() if k in done}
     if not wall:
-        raise runs.RunError(f"--tables-from {folder}: no study has finished there")
+        raise runfolder.RunError(f"--tables-from {folder}: no study has finished there")
     if args.only is not None:  # the blocks of these studies only
         missing = [n for n in args.only if n not in wall]
         if missing:
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--tables-from {folder} --only: {', '.join(missing)} not finished "
                 f"there (finished: {', '.join(sorted(wall))})"
             )

@@ -30,7 +30,8 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsBase, SettingsError, require
 from jaxflow import paper, validate
 from jaxflow.envs.cylinders import PRESETS
@@ -176,7 +177,7 @@ def run(settings: SimulateSettings, *, progress: bool = True, plot=None) -> dict
     ``plot``: a file for the final vorticity (checked before computing).
     """
     settings = require(settings, SimulateSettings, "simulate.run(): settings")
-    runs.check_output_file(plot, "--plot")
+    runfolder.check_output_file(plot, "--plot")
     config, rates = check(settings)
 
     from jaxflow import wake
@@ -361,8 +362,8 @@ def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
     with cli.errors(parser):
-        runs.check_output_file(args.json, "--json")
-        runs.check_output_file(args.plot, "--plot")
+        runfolder.check_output_file(args.json, "--json")
+        runfolder.check_output_file(args.plot, "--plot")
         settings = build_settings(args)
         if settings.dtype == "float64":
             import jax
@@ -371,7 +372,7 @@ def main(argv=None) -> dict:
         check(settings)  # before computing: the flow, the window, the cache folder
         result = run(settings, progress=not args.no_progress, plot=args.plot)
         report(result, settings.force)
-        runs.write_output_json(args.json, result)
+        runfolder.write_output_json(args.json, result)
     return result
 
 

@@ -36,9 +36,10 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsBase, SettingsError
-from jaxflow import paper, validate
+from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 COMMAND = "experiments.static_sweep"
@@ -461,11 +462,11 @@ def build_settings(args) -> SweepSettings:
 
 
 def default_dir(args, settings: SweepSettings) -> pathlib.Path:
-    """``runs/sweep-<preset>``: where ``flow_control.sweep_reference`` looks."""
+    """``runs/sweep-<preset>``: where ``flow_reference.sweep_reference`` looks."""
     return pathlib.Path("runs") / f"sweep-{settings.preset}"
 
 
-def _stored_rows(run: runs.Run, config, points) -> list[dict]:
+def _stored_rows(run: runfolder.Run, config, points) -> list[dict]:
     """The rows a resumed sweep holds: read through the manifest (a missing or
     unreadable table with points recorded done is one line naming it), on the grid."""
     path = run.file(TABLE)
@@ -478,14 +479,14 @@ def _stored_rows(run: runs.Run, config, points) -> list[dict]:
     for r in rows:
         key = point_key(r["eps1"], r["eps2"])
         if key not in grid or key in seen:
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {run.path}: {path} holds eps = {key}, "
                 f"{'twice' if key in seen else 'not a point of this grid'}; restore "
                 "it or start a new run"
             )
         seen.add(key)
     if len(rows) < run.done:
-        raise runs.RunError(
+        raise runfolder.RunError(
             f"--resume {run.path}: the manifest records {run.done} points done but "
             f"{path} holds {len(rows)}; restore it or start a new run"
         )
@@ -503,7 +504,7 @@ def run_sweep(prep: cli.Prepared) -> dict:
     n_settle, n_average = s.window_steps(config.dt)
     points = s.points()
     batch = min(args.batch, len(points))
-    runs.check_memory(
+    runfolder.check_memory(
         batch * flow_bytes(config),
         f"--batch {batch} flows x ({config.grid.nx} x {config.grid.ny} cells)",
     )
@@ -513,7 +514,7 @@ def run_sweep(prep: cli.Prepared) -> dict:
     if prep.resumed:
         stored_flow = prep.run.manifest.get("flow")
         if not isinstance(stored_flow, dict) or not same_flow(stored_flow, flow):
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {prep.path}: the stored sweep's flow differs from the one "
                 "this version builds from its options; start a new run"
             )
@@ -590,7 +591,7 @@ def run_sweep(prep: cli.Prepared) -> dict:
         summary["wall_time_s_this_run"] = wall
         summary["wall_time_s_total"] = wall_before + wall
         summary["points_this_run"] = int(len(todo))
-        runs.atomic_write_text(out / SUMMARY, json.dumps(summary, indent=2))
+        files.atomic_write(out / SUMMARY, json.dumps(summary, indent=2))
         if not args.no_plot:
             plot(rows, summary, out / FIGURE, config.name)
         run.finish(done=len(rows), wall_s=wall_before + wall)
@@ -629,12 +630,12 @@ def main(argv=None) -> dict:
             outputs=("json",),
         )
         if prep.resumed:  # the free options keep their stored values unless typed
-            typed = runs.typed_options(parser, prep.argv)
+            typed = runfolder.typed_options(parser, prep.argv)
             for dest in FREE:
                 if dest not in typed and dest in prep.run.options:
                     setattr(prep.args, dest, prep.run.options[dest])
         summary = run_sweep(prep)
-        runs.write_output_json(prep.args.json, summary)
+        runfolder.write_output_json(prep.args.json, summary)
     return summary
 
 

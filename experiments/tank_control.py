@@ -9,7 +9,7 @@ power-gain task (eta, one action eps2 = -eps1, N(0, 0.01^2) exploration). The ag
 and its trainer are the main job's (``agents.trainer``); the environment is
 :class:`jaxflow.tank.env.TankEnv`.
 
-The run folder follows the one run protocol (``experiments.runs``): ``config.json``
+The run folder follows the one run protocol (``agents.runfolder``): ``config.json``
 (the manifest: command, settings, the tank's facts, the link, the measured Cd0, the
 state) is written before the first tow. There is one tank, so seeds run one after
 another, each in ``RUN_DIR/seed-K`` (seed.json, metrics.csv, traces/, tows.jsonl,
@@ -37,7 +37,8 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.flow_experiment import td3_params
 from experiments.flow_records import (
     episode_stats,
@@ -48,7 +49,7 @@ from experiments.flow_records import (
     write_trace,
 )
 from experiments.settings import SettingsBase, SettingsError, require
-from jaxflow import paper, validate
+from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import CASES, REWARD_PARAMS
 
 COMMAND = "experiments.tank_drag_reduction"
@@ -338,7 +339,7 @@ def check_fits(settings: TankSettings, n_actions: int) -> None:
             f"{settings.episodes} episodes of {n_actions} actions store: the critic "
             "would never update; use a smaller --batch or more --episodes"
         )
-    runs.check_memory(
+    runfolder.check_memory(
         capacity(settings, n_actions) * _TRANSITION_BYTES, "one seed's replay buffer"
     )
 
@@ -386,7 +387,7 @@ def _metrics_reader(episodes: int):
     return read
 
 
-def check_stored(run: runs.Run, settings: TankSettings) -> None:
+def check_stored(run: runfolder.Run, settings: TankSettings) -> None:
     """Before a resume touches the tank: every file the manifest needs is there and
     readable (checkpoints parse, complete seeds have all their episodes)."""
     for name in run.state.get("files", []):
@@ -402,7 +403,7 @@ def check_stored(run: runs.Run, settings: TankSettings) -> None:
 def run_seed(
     exp: TankExperiment,
     k: int,
-    run: runs.Run,
+    run: runfolder.Run,
     *,
     retries: int = 3,
     progress: bool = True,
@@ -420,7 +421,7 @@ def run_seed(
     seed_dir.mkdir(parents=True, exist_ok=True)
     if not (seed_dir / SEED_INFO).is_file():
         info = {"seed_index": k, "cd0": exp.cd0, "capacity": exp.td3_config.capacity}
-        runs.atomic_write_text(seed_dir / SEED_INFO, json.dumps(info, indent=2))
+        files.atomic_write(seed_dir / SEED_INFO, json.dumps(info, indent=2))
     base = k * s.episodes
     recorded = max(0, min(run.done - base, s.episodes))
     tows_path = seed_dir / "tows.jsonl"
@@ -435,7 +436,7 @@ def run_seed(
             reader=lambda p: restore_state(p.parent, state),
         )
         if state["episode"] < recorded:
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {run.path}: {seed_dir / 'checkpoint.msgpack'} holds "
                 f"episode {state['episode']} but the manifest records {recorded} "
                 "done; restore the checkpoint or start a new run"
@@ -444,7 +445,7 @@ def run_seed(
 
     def write_tows():
         new = "".join(json.dumps(t) + "\n" for t in exp.base_env.tows[first_tow:])
-        runs.atomic_write_text(tows_path, earlier_tows + new)
+        files.atomic_write(tows_path, earlier_tows + new)
 
     def on_episode(state, result):
         e = result.episode - 1
@@ -526,7 +527,7 @@ def _append_json(path: pathlib.Path, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
-def gather(run: runs.Run, seeds: int, episodes: int) -> dict:
+def gather(run: runfolder.Run, seeds: int, episodes: int) -> dict:
     """The seeds' recorded histories side by side: ``(episodes, seeds)``."""
     history = history_template(episodes, seeds)
     done = episodes
@@ -541,7 +542,7 @@ def gather(run: runs.Run, seeds: int, episodes: int) -> dict:
     return {"history": history, "episode": done}
 
 
-def report(settings: TankSettings, run: runs.Run, wall: float) -> dict:
+def report(settings: TankSettings, run: runfolder.Run, wall: float) -> dict:
     """The run folder's metrics.csv, summary.json and figures, from what the folder
     holds (no tank needed); returns the summary."""
     from experiments import flow_control_plots as figs
@@ -566,7 +567,7 @@ def report(settings: TankSettings, run: runs.Run, wall: float) -> dict:
         paths.append(figs.power_gain(run.path, plot, record.cd0, ref))
     results["figures"] = [str(p) for p in paths if p is not None]
     results["summary_json"] = str(run.file("summary.json"))
-    runs.atomic_write_text(run.file("summary.json"), json.dumps(results, indent=2))
+    files.atomic_write(run.file("summary.json"), json.dumps(results, indent=2))
     return results
 
 
@@ -658,11 +659,11 @@ def run(
     validate.boolean("resume", resume, error=SettingsError)
     stored = None
     if resume:
-        stored = runs.open_resume(run_dir, COMMAND)
-        runs.check_settings_match(stored, settings.to_dict())
+        stored = runfolder.open_resume(run_dir, COMMAND)
+        runfolder.check_settings_match(stored, settings.to_dict())
         path = pathlib.Path(run_dir)
     else:
-        path = runs.check_new(run_dir, COMMAND)
+        path = runfolder.check_new(run_dir, COMMAND)
     prep = cli.Prepared(
         command=COMMAND,
         args=argparse.Namespace(),

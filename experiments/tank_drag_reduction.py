@@ -33,7 +33,8 @@ from __future__ import annotations
 
 import sys
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsError
 from jaxflow import paper
 from jaxflow.envs.cylinders import CASES
@@ -155,7 +156,7 @@ def link_from(prep, parser):
     from experiments.tank_control import TankLink
 
     args = prep.args
-    typed = runs.typed_options(parser, prep.argv)
+    typed = runfolder.typed_options(parser, prep.argv)
     given = {"url": args.tank, "timeout_s": args.timeout, "retries": args.retries}
     names = {"url": "tank", "timeout_s": "timeout", "retries": "retries"}
     if prep.resumed:
@@ -267,7 +268,7 @@ def main(argv=None) -> int:
         if results is None:  # stopped early (stop_after, tests)
             print(f"stopped; continue with: {parser.prog} --resume {prep.path}")
             return 0
-        runs.write_output_json(prep.args.json, results)
+        runfolder.write_output_json(prep.args.json, results)
     print_summary(results, prep.settings)
     return 0
 

@@ -33,9 +33,10 @@ import sys
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsBase
-from jaxflow import paper
+from jaxflow import files, paper
 from jaxflow.envs.cylinders import CASES
 
 COMMAND = "experiments.tank_study"
@@ -110,7 +111,7 @@ def table(out: pathlib.Path, reader=None) -> list[dict]:
     for case, task in TASKS:
         sub = folder(pathlib.Path(""), case, task)
         summary = read(str(sub / "summary.json"),
-                       lambda p: runs.read_json(p, "summary"))
+                       lambda p: runfolder.read_json(p, "summary"))
         metrics = read(str(sub / "metrics.csv"), read_metrics)
         n_ep = max(r["episode"] for r in metrics)
         n_seeds = max(r["seed"] for r in metrics) + 1
@@ -170,7 +171,7 @@ def run_tasks(prep, link, *, token=None, progress=True, stop_after=None):
             if run.done > k:
                 continue  # finished (its files were checked when the study opened)
             sub = folder(run.path, case, task)
-            exists = (sub / runs.MANIFEST).is_file()
+            exists = (sub / runfolder.MANIFEST).is_file()
             print(f"{task} case {case}: {'resuming' if exists else 'starting'} "
                   f"{sub}", flush=True)
             result = tank_control.run(
@@ -192,15 +193,15 @@ def label(case: str) -> str:
     return f"case {case}: {c['reward']} reward, {filt}"
 
 
-def report(run: runs.Run, settings: TankStudySettings) -> dict:
+def report(run: runfolder.Run, settings: TankStudySettings) -> dict:
     """The table (study.json) and the cases' figure, from the task folders."""
     from experiments.flow_control_plots import compare_runs
     from experiments.tank_control import reference
 
     rows = table(run.path, reader=lambda name, parse: run.require(name, reader=parse))
     facts = run.require(
-        str(folder(pathlib.Path(""), "I", "drag") / runs.MANIFEST),
-        reader=lambda p: runs.read_json(p, "manifest"),
+        str(folder(pathlib.Path(""), "I", "drag") / runfolder.MANIFEST),
+        reader=lambda p: runfolder.read_json(p, "manifest"),
     ).get("tank")
     ref = reference(settings.task_settings("I", "drag"), facts)
     cases = [case for case, task in TASKS if task == "drag"]
@@ -213,7 +214,7 @@ def report(run: runs.Run, settings: TankStudySettings) -> dict:
         cd_label="Cd (measured, t ≥ still + 5 s)",
     )
     results = {"rows": rows, "figure": str(fig), "run_dir": str(run.path)}
-    runs.atomic_write_text(run.path / "study.json", json.dumps(results, indent=2))
+    files.atomic_write(run.path / "study.json", json.dumps(results, indent=2))
     return results
 
 
@@ -240,7 +241,7 @@ def main(argv=None) -> int:
                                 progress=not prep.args.no_progress)
         except single.tank_failures() as err:
             return single.tank_failure(parser, err, prep.path)
-        runs.write_output_json(prep.args.json, results)
+        runfolder.write_output_json(prep.args.json, results)
     print_table(results)
     return 0
 

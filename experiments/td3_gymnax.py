@@ -19,7 +19,7 @@ All seeds run as one ``jit(vmap)`` program per episode, built by the generic tra
 (``agents.trainer``) with its auto-reset adapter (gymnax resets by itself and reports
 the true successor in ``info["final_observation"]``); its host loop gates the first
 updates and evaluates the deterministic policy. The run folder (the one run protocol,
-``experiments.runs``: ``--run-dir DIR`` a new, absent or empty folder) holds the
+``agents.runfolder``: ``--run-dir DIR`` a new, absent or empty folder) holds the
 manifest ``config.json``, the checkpoint of every episode, ``summary.json`` and
 ``learning_curve.png``; ``--resume DIR`` continues the run bit for bit (options typed
 beside it must equal the stored ones; a finished run only has its figure and summary
@@ -46,9 +46,10 @@ import time
 
 import numpy as np
 
-from experiments import cli, runs
+from agents import runfolder
+from experiments import cli
 from experiments.settings import SettingsBase, SettingsError, require
-from jaxflow import paper, validate
+from jaxflow import files, paper, validate
 
 COMMAND = "experiments.td3_gymnax"
 PROTOCOLS = {
@@ -296,7 +297,7 @@ def memory_per_seed(config, batch: int) -> dict:
 def check_memory(config, s: dict) -> None:
     parts = memory_per_seed(config, s["batch"])
     mib = {k: v / 2**20 for k, v in parts.items()}
-    runs.check_memory(
+    runfolder.check_memory(
         s["seeds"] * sum(parts.values()),
         f"{s['seeds']} seeds x (replay buffer {mib['buffer']:.2f} MiB + networks "
         f"{mib['networks']:.2f} MiB + an update's batch {mib['update']:.2f} MiB)")
@@ -338,16 +339,16 @@ def run(settings: GymnaxSettings, run_dir, *, resume: bool = False,
         validate.integer("stop_after", stop_after, minimum=1, error=SettingsError)
     prepared = prepare_run(settings)
     if resume:
-        stored = runs.open_resume(run_dir, COMMAND)
-        runs.check_settings_match(stored, settings.to_dict())
+        stored = runfolder.open_resume(run_dir, COMMAND)
+        runfolder.check_settings_match(stored, settings.to_dict())
         check_stored(stored)
         finished = stored.finished
-        stored.manifest["resolved"] = runs._json_value(prepared[-1])
-        runs.mark_resumed(stored)
+        stored.manifest["resolved"] = runfolder.json_value(prepared[-1])
+        runfolder.mark_resumed(stored)
         the_run = stored
     else:
         options = {**vars(build_parser().parse_args([])), **settings.to_dict()}
-        the_run = runs.create(run_dir, COMMAND, settings=settings.to_dict(),
+        the_run = runfolder.create(run_dir, COMMAND, settings=settings.to_dict(),
                               options=options, total=settings.episodes,
                               extra={"resolved": prepared[-1]})
         finished = False
@@ -356,25 +357,25 @@ def run(settings: GymnaxSettings, run_dir, *, resume: bool = False,
                      stop_after=stop_after, progress=progress)
 
 
-def check_stored(stored: runs.Run) -> None:
+def check_stored(stored: runfolder.Run) -> None:
     """What a resume reads, read before anything is computed."""
     from flax import serialization
 
     if stored.finished:
-        stored.require("summary.json", reader=runs.read_json)
+        stored.require("summary.json", reader=runfolder.read_json)
     elif stored.done > 0:
         stored.require("checkpoint.msgpack",
                        reader=lambda p: serialization.msgpack_restore(p.read_bytes()))
 
 
-def train(run_: runs.Run, settings: GymnaxSettings, prepared, *, finished: bool,
+def train(run_: runfolder.Run, settings: GymnaxSettings, prepared, *, finished: bool,
           stop_after: int | None = None, progress: bool = True) -> dict:
     """The computing in an opened run folder: train (from the checkpoint once
     ``run_.done > 0``), evaluate, write the summary and the learning curve."""
     env, env_params, config, hp, s = prepared
     run_dir = run_.path
     if finished:
-        results = run_.require("summary.json", reader=runs.read_json)
+        results = run_.require("summary.json", reader=runfolder.read_json)
         print(f"{run_dir}: the run is finished ({s['episodes']} episodes); its "
               "figure is redrawn from its summary", flush=True)
         results["plot"] = str(plot_curves(results, run_dir / "learning_curve.png"))
@@ -401,7 +402,7 @@ def train(run_: runs.Run, settings: GymnaxSettings, prepared, *, finished: bool,
         state = run_.require("checkpoint.msgpack",
                              reader=lambda p: restore_state(p.parent, template))
         if state["episode"] < run_.done:
-            raise runs.RunError(
+            raise runfolder.RunError(
                 f"--resume {run_dir}: the manifest records {run_.done} episodes done "
                 f"but the checkpoint holds {state['episode']}; restore it or start a "
                 "new run")
@@ -441,8 +442,8 @@ def train(run_: runs.Run, settings: GymnaxSettings, prepared, *, finished: bool,
               f"--resume {run_dir}", flush=True)
         return results
     results["plot"] = str(plot_curves(results, run_dir / "learning_curve.png"))
-    runs.atomic_write_text(run_dir / "summary.json",
-                           json.dumps(runs._json_value(results), indent=2))
+    files.atomic_write(run_dir / "summary.json",
+                           json.dumps(runfolder.json_value(results), indent=2))
     run_.finish()
     return results
 
@@ -551,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:
         with the_run:
             results = train(the_run, settings, prepared, finished=finished,
                             stop_after=args.stop_after, progress=not args.no_progress)
-        runs.write_output_json(args.json, results)
+        runfolder.write_output_json(args.json, results)
     per_seed = ", ".join(f"{x:.1f}" for x in results["final_eval_per_seed"])
     print(
         f"{settings.env} {settings.protocol}: final deterministic eval "

@@ -11,13 +11,11 @@ A cache entry that cannot be read or does not fit its configuration is reported 
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import json
 import os
 import pathlib
-import tempfile
 import warnings
 import zipfile
 
@@ -25,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxflow import files
 from jaxflow.config import FlowConfig
 from jaxflow.solver import (
     FlowState,
@@ -162,16 +161,7 @@ def save_state(path, state: FlowState, meta: dict | None = None, history=None):
         arrays["history_total"] = np.asarray(history.total)
         arrays["history_pressure"] = np.asarray(history.pressure)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, meta=json.dumps(meta or {}), **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        # a failed or interrupted write (full disk, Ctrl-C) leaves no stray temp file
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    files.atomic_npz(path, {"meta": json.dumps(meta or {}), **arrays})
 
 
 def load_state(path):

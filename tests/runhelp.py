@@ -10,7 +10,7 @@ import json
 import os
 import pathlib
 
-from experiments import runs
+from agents import runfolder
 
 #: The learning commands' coarse task: 8 cells per D (128 x 64; dt 0.12/7, 7 steps
 #: per action), 1 D/U of control from t = 1: 9 actions per episode, the late window
@@ -60,4 +60,4 @@ def forbid(monkeypatch, targets, error: type[BaseException] = AssertionError,
 
 def manifest(folder) -> dict:
     """A run folder's manifest as stored."""
-    return json.loads((pathlib.Path(folder) / runs.MANIFEST).read_text())
+    return json.loads((pathlib.Path(folder) / runfolder.MANIFEST).read_text())

@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 
 from agents.td3 import TD3Config, TD3Params
 from agents.trainer import TrainConfig
-from experiments.flow_control import Settings, SettingsError
+from experiments.flow_settings import Settings
+from experiments.settings import SettingsError
 from jaxflow.config import paper
 from jaxflow.envs.cylinders import CylinderTask, EnvParams
 

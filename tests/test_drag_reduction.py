@@ -20,8 +20,17 @@ from flax import serialization
 from runhelp import COARSE_TASK, wake_cache
 
 from agents import checkpoint
-from experiments import drag_reduction, flow_control, power_gain
-from experiments.flow_control import Settings, SettingsError
+from experiments import (
+    drag_reduction,
+    flow_control,
+    flow_experiment,
+    flow_progress,
+    flow_reference,
+    flow_settings,
+    power_gain,
+)
+from experiments.flow_settings import Settings
+from experiments.settings import SettingsError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # runhelp.COARSE_TASK: 9 actions per episode, the late window t >= 1.75 its last 3.
@@ -285,7 +294,7 @@ def test_kalman_case_filters_the_observation(cache, tmp_path):
         updates=10,
         hidden=(16, 16),
     )
-    exp = flow_control.Experiment(settings, progress=False)
+    exp = flow_experiment.Experiment(settings, progress=False)
     assert exp.env_params.kf.q == pytest.approx(0.25)
     assert exp.flow_params.cl_weight == pytest.approx(0.1)
     assert exp.flow_params.obs_noise == pytest.approx(0.5)
@@ -333,8 +342,9 @@ def test_automatic_chunks_keep_calls_short():
     s = Settings(seeds=5)
     chunk = s.auto_chunk(417, 16)
     n_chunks = -(-417 // chunk)
-    per_call = chunk * 16 * 5 * flow_control.STEP_COST_S[2]
-    assert per_call <= flow_control.CHUNK_BUDGET_S and n_chunks * chunk - 417 < n_chunks
+    per_call = chunk * 16 * 5 * flow_settings.STEP_COST_S[2]
+    assert per_call <= flow_settings.CHUNK_BUDGET_S
+    assert n_chunks * chunk - 417 < n_chunks
     assert Settings(chunk=1000).auto_chunk(417, 16) == 417
 
 
@@ -406,9 +416,9 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
     monkeypatch.chdir(tmp_path)  # no runs/sweep-paper here
     monkeypatch.setattr(brinkman, "_WARNED", set())  # as in a fresh process
     phases = []
-    phase = flow_control._ProgressBar.phase
+    phase = flow_progress.ProgressBar.phase
     monkeypatch.setattr(
-        flow_control._ProgressBar,
+        flow_progress.ProgressBar,
         "phase",
         lambda self, p, e: (phases.append((p, e)), phase(self, p, e)),
     )
@@ -429,7 +439,7 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["warnings"] == [note]
     ref = summary["reference"]
-    assert ref["source"] == flow_control.STATIC_SOURCE
+    assert ref["source"] == flow_reference.STATIC_SOURCE
     assert np.isfinite(ref["cd0"]) and np.isfinite(ref["cd_star"])
     assert ref["eps_star"] == [-5.0, 5.0]
     assert len(ref["first_episode_reaching_95"]) == 1
@@ -457,10 +467,10 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
     assert phases == [("acting", 1), ("updates", 1), ("acting", 2), ("updates", 2)]
 
     # A resume finds the two points in the run folder and does not measure again.
-    stored = (run_dir / flow_control.REFERENCE_POINTS).read_text()
+    stored = (run_dir / flow_reference.REFERENCE_POINTS).read_text()
     assert drag_reduction.main(["--resume", str(run_dir), "--no-progress"]) == 0
     assert "no static sweep" not in capsys.readouterr().out
-    assert (run_dir / flow_control.REFERENCE_POINTS).read_text() == stored
+    assert (run_dir / flow_reference.REFERENCE_POINTS).read_text() == stored
     again = json.loads((run_dir / "summary.json").read_text())["reference"]
     assert (again["cd0"], again["cd_star"]) == (ref["cd0"], ref["cd_star"])
 
@@ -472,7 +482,7 @@ def test_progress_bar_counts_actions_and_names_the_phase():
         task=SimpleNamespace(n_actions=9),
         train_config=SimpleNamespace(steps_per_call=4),
     )
-    bar = flow_control._ProgressBar(Settings(episodes=3), exp, 0, enabled=True)
+    bar = flow_progress.ProgressBar(Settings(episodes=3), exp, 0, enabled=True)
     assert bar.total == bar.bar.total == 3 * 9
     assert bar.post["phase"] == "compiling"
     bar.phase("acting", 1)
@@ -488,7 +498,7 @@ def test_progress_bar_counts_actions_and_names_the_phase():
     assert bar.post["phase"] == "acting"
     bar.close()
     with_eval = Settings(episodes=3, eval_every=2)  # evaluations after 2 and 3
-    resumed = flow_control._ProgressBar(with_eval, exp, 2, enabled=True)
+    resumed = flow_progress.ProgressBar(with_eval, exp, 2, enabled=True)
     assert resumed.total == (3 + 2) * 9 and resumed.bar.n == (2 + 1) * 9
     resumed.phase("evaluation", 3)
     assert resumed.post["phase"].startswith("evaluation")

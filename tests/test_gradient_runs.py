@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from runhelp import forbid
 
-from experiments import gradient_control, runs
+from agents import runfolder
+from experiments import gradient_control
 from experiments.gradient_policy import (
     PolicySettings,
     StaticSettings,
@@ -67,7 +68,7 @@ def refused(main, argv, message, capsys):
 def fake_td3(path, *, command="experiments.drag_reduction", summary=True,
              metrics=True):
     """A finished main-job run folder: manifest, metrics.csv, summary.json."""
-    runs.create(path, command, settings={"preset": "paper", "seeds": 2,
+    runfolder.create(path, command, settings={"preset": "paper", "seeds": 2,
                                          "episodes": 2})
     if metrics:
         with open(path / "metrics.csv", "w", newline="") as f:
@@ -423,15 +424,15 @@ def test_python_api_run_resumes_from_the_command_line(tmp_path):
     assert manifest["options"]["windows"] == [1]
     # The command line takes the folder over (finished: nothing computed).
     assert gradient_control.main(["windows", "--resume", str(run)]) == 0
-    with pytest.raises(runs.RunError, match="not empty"):
+    with pytest.raises(runfolder.RunError, match="not empty"):
         run_windows(s, run, progress=False)
     # A resume from Python reads the stored files first, and leaves the manifest as
     # it was when one is unreadable.
     (run / "gradients.npz").write_bytes(b"PK\x03\x04 truncated")
-    with pytest.raises(runs.RunError, match="gradients.npz is unreadable"):
+    with pytest.raises(runfolder.RunError, match="gradients.npz is unreadable"):
         run_windows(s, run, progress=False, resume=True)
     assert _manifest(run)["state"]["status"] == "finished"
-    with pytest.raises(runs.RunError, match="setting 'windows' is \\[1\\]"):
+    with pytest.raises(runfolder.RunError, match="setting 'windows' is \\[1\\]"):
         run_windows(s.replace(windows=(1, 2)), run, resume=True)
 
 
@@ -511,7 +512,7 @@ def test_td3_gymnax_resume_rules(tmp_path, capsys, monkeypatch):
     assert "the run is finished" in capsys.readouterr().out
     # A folder of another command.
     other = tmp_path / "other"
-    runs.create(other, "experiments.drag_reduction")
+    runfolder.create(other, "experiments.drag_reduction")
     refused(td3_gymnax.main, ["--resume", str(other)],
             "a run of experiments.drag_reduction, not of experiments.td3_gymnax",
             capsys)

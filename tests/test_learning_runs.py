@@ -12,9 +12,15 @@ import pytest
 from flax import serialization
 from runhelp import COARSE_TASK, forbid, wake_cache
 
-from agents import checkpoint
-from experiments import drag_reduction, flow_control, kalman_ablation, power_gain, runs
-from experiments.flow_control import Settings
+from agents import checkpoint, runfolder
+from experiments import (
+    drag_reduction,
+    flow_control,
+    flow_records,
+    kalman_ablation,
+    power_gain,
+)
+from experiments.flow_settings import Settings
 from experiments.settings import SettingsError
 
 SMALL = [
@@ -223,14 +229,14 @@ def test_a_folder_of_another_program_is_left_untouched(tmp_path, capsys, no_comp
 def test_a_folder_of_another_command_is_refused_naming_both(
     tmp_path, capsys, no_compute
 ):
-    power = runs.create(tmp_path / "p", "experiments.power_gain").path
+    power = runfolder.create(tmp_path / "p", "experiments.power_gain").path
     refused(
         drag_reduction.main,
         ["--resume", str(power)],
         "a run of experiments.power_gain, not of experiments.drag_reduction",
         capsys,
     )
-    drag = runs.create(tmp_path / "d", "experiments.drag_reduction").path
+    drag = runfolder.create(tmp_path / "d", "experiments.drag_reduction").path
     refused(
         power_gain.main,
         ["--resume", str(drag)],
@@ -325,7 +331,7 @@ def copy(stopped, tmp_path):
 
 
 def test_a_run_made_from_python_records_its_state(stopped):
-    manifest = json.loads((stopped / runs.MANIFEST).read_text())
+    manifest = json.loads((stopped / runfolder.MANIFEST).read_text())
     assert manifest["command"] == "experiments.drag_reduction"
     assert manifest["state"]["status"] == "running"
     assert manifest["state"]["done"] == 1 and manifest["state"]["total"] == 2
@@ -345,7 +351,7 @@ def test_a_deleted_checkpoint_is_named_not_retrained(copy, capsys, no_compute):
         capsys,
     )
     assert str(copy / checkpoint.FILENAME) in line and "is missing" in line
-    with pytest.raises(runs.RunError, match="checkpoint.msgpack is missing"):
+    with pytest.raises(runfolder.RunError, match="checkpoint.msgpack is missing"):
         flow_control.run(TINY, copy, resume=True)
 
 
@@ -356,12 +362,12 @@ def test_a_truncated_checkpoint_is_named(copy, capsys, no_compute):
         drag_reduction.main, ["--resume", str(copy)], "is unreadable", capsys
     )
     assert str(path) in line
-    manifest = json.loads((copy / runs.MANIFEST).read_text())
+    manifest = json.loads((copy / runfolder.MANIFEST).read_text())
     assert manifest["state"]["status"] == "running"  # refused before it was touched
 
 
 def test_a_corrupt_manifest_is_one_line(copy, capsys, no_compute):
-    (copy / runs.MANIFEST).write_text('{"command": "experiments.drag_red')
+    (copy / runfolder.MANIFEST).write_text('{"command": "experiments.drag_red')
     refused(
         drag_reduction.main,
         ["--resume", str(copy)],
@@ -404,11 +410,11 @@ def test_resume_continues_an_old_checkpoint_and_a_finished_run_computes_nothing(
     summary and figures without computing."""
     path = copy / checkpoint.FILENAME
     raw = serialization.msgpack_restore(path.read_bytes())
-    for k in flow_control.EVAL_METRICS:
+    for k in flow_records.EVAL_METRICS:
         raw["history"].pop(k)
     path.write_bytes(serialization.msgpack_serialize(raw))
     assert drag_reduction.main(["--resume", str(copy), "--no-progress"]) == 0
-    rows = flow_control.read_metrics(copy / "metrics.csv")
+    rows = flow_records.read_metrics(copy / "metrics.csv")
     assert [(r["episode"], r["seed"]) for r in rows] == [(1, 0), (2, 0)]
     assert np.isnan(rows[0]["eval_cd_late_mean"]) and np.isfinite(
         rows[0]["eval_return"]
@@ -420,7 +426,7 @@ def test_resume_continues_an_old_checkpoint_and_a_finished_run_computes_nothing(
         rows[1]["eval_cd_late_mean"], rel=1e-6
     )
     assert len(summary["reference"]["first_eval_episode_reaching_95"]) == 1
-    manifest = json.loads((copy / runs.MANIFEST).read_text())
+    manifest = json.loads((copy / runfolder.MANIFEST).read_text())
     assert manifest["state"]["status"] == "finished" and manifest["state"]["done"] == 2
     capsys.readouterr()
 
@@ -439,7 +445,7 @@ def test_resume_continues_an_old_checkpoint_and_a_finished_run_computes_nothing(
     assert (copy / checkpoint.FILENAME).read_bytes() == before
     results = flow_control.run(TINY, copy, resume=True, progress=False)
     assert results["episodes_done"] == 2
-    with pytest.raises(runs.RunError, match="use --resume"):
+    with pytest.raises(runfolder.RunError, match="use --resume"):
         flow_control.run(TINY, copy)  # a new run into a full folder
 
 
@@ -450,7 +456,7 @@ def test_a_failed_run_records_its_error(cache, tmp_path, monkeypatch):
     monkeypatch.setattr(flow_control, "Experiment", broken)
     with pytest.raises(RuntimeError):
         flow_control.run(TINY, tmp_path / "r", reference=False)
-    state = json.loads((tmp_path / "r" / runs.MANIFEST).read_text())["state"]
+    state = json.loads((tmp_path / "r" / runfolder.MANIFEST).read_text())["state"]
     assert state["status"] == "failed"
     assert state["error"] == "RuntimeError: the solver broke"
 
@@ -459,7 +465,7 @@ def test_an_ablation_case_folder_deleted_is_named(tmp_path, capsys, no_compute):
     parser = kalman_ablation.build_parser()
     argv = [*SMALL, "--seeds", "1", "--reference", str(fake_sweep(tmp_path / "s"))]
     args = parser.parse_args(argv)
-    run = runs.create(
+    run = runfolder.create(
         tmp_path / "a",
         kalman_ablation.COMMAND,
         settings=kalman_ablation.settings_from_args(args),
@@ -483,8 +489,8 @@ def test_filter_start_needs_the_filter_and_reaches_the_filter(capsys, cache):
     import jax
 
     from experiments import drag_reduction
-    from experiments.flow_control import Settings
     from experiments.flow_experiment import Experiment
+    from experiments.flow_settings import Settings
 
     with pytest.raises(SystemExit) as stop:
         drag_reduction.main(["--filter-start", "first-observation", "--no-progress"])

@@ -8,7 +8,8 @@ import time
 
 import pytest
 
-from experiments import reproduce, runs
+from agents import runfolder
+from experiments import reproduce
 
 
 def test_replace_blocks_leaves_the_prose_alone():
@@ -33,18 +34,18 @@ def test_folder_status(tmp_path):
     assert reproduce.folder_status(tmp_path / "none") == "new"
     (tmp_path / "empty").mkdir()
     assert reproduce.folder_status(tmp_path / "empty") == "new"
-    run = runs.create(tmp_path / "r", "toy", settings={})
+    run = runfolder.create(tmp_path / "r", "toy", settings={})
     assert reproduce.folder_status(run.path) == "unfinished"
     run.finish()
     assert reproduce.folder_status(run.path) == "finished"
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "x").write_text("")
-    with pytest.raises(runs.RunError, match="manifest"):
+    with pytest.raises(runfolder.RunError, match="manifest"):
         reproduce.folder_status(tmp_path / "junk")
     # the notebooks' choice: the first finished folder, passing over the rest
-    other = runs.create(tmp_path / "other", "toy", settings={})
+    other = runfolder.create(tmp_path / "other", "toy", settings={})
     other.finish()
-    going = runs.create(tmp_path / "going", "toy", settings={})  # unfinished
+    going = runfolder.create(tmp_path / "going", "toy", settings={})  # unfinished
     pick = reproduce.finished_run
     assert pick(tmp_path / "none", tmp_path / "junk", run.path, other.path) == run.path
     assert pick(going.path, other.path, run.path) == other.path
@@ -83,7 +84,7 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     assert mine[1] == cell(json.loads(policy.read_text())["final_cd_late"])
     assert td3[1] == cell(summary["final_cd_late_per_seed"][0])
     assert td3[4] == cell(summary["final_eval_cd_late_per_seed"][0])
-    manifest = json.loads((out / runs.MANIFEST).read_text())
+    manifest = json.loads((out / runfolder.MANIFEST).read_text())
     assert manifest["state"]["status"] == "finished"
     assert set(manifest["state"]["wall_s"]) == set(reproduce.STUDIES)
 
@@ -147,14 +148,14 @@ def test_a_study_cut_between_parts_keeps_the_time_of_the_parts_it_finished(
         if len(calls) == 2:
             raise RuntimeError("killed")
         time.sleep(0.3)
-        runs.create(folder, part.module).finish()
+        runfolder.create(folder, part.module).finish()
 
     monkeypatch.setattr(reproduce, "run_part", fake_part)
     out = tmp_path / "repro"
     argv = ["--small", "--only", "gradient-static", "--no-progress"]
     with pytest.raises(RuntimeError, match="killed"):
         reproduce.main([*argv, "--run-dir", str(out)])
-    state = json.loads((out / runs.MANIFEST).read_text())["state"]
+    state = json.loads((out / runfolder.MANIFEST).read_text())["state"]
     assert state["wall_s"]["gradient-static"] >= 0.3
     assert "gradient-static" not in (state.get("studies_done") or [])
 
@@ -168,16 +169,16 @@ def test_every_study_has_parts_at_both_sizes(tmp_path):
 
 def test_tables_from_only_prints_the_named_finished_studies(tmp_path, capsys):
     committed = reproduce.COMMITTED
-    if not (committed / runs.MANIFEST).is_file():
+    if not (committed / runfolder.MANIFEST).is_file():
         pytest.skip("no committed reproduce folder")
     assert (
         reproduce.main(["--tables-from", str(committed), "--only", "sweep-paper"]) == 0
     )
     assert list(reproduce.read_blocks(capsys.readouterr().out)) == ["sweep-paper"]
     # a study the folder has not finished is named, with what it has
-    manifest = json.loads((committed / runs.MANIFEST).read_text())
+    manifest = json.loads((committed / runfolder.MANIFEST).read_text())
     manifest["state"].update(studies_done=["sweep-paper"], wall_s={"sweep-paper": 1.0})
-    (tmp_path / runs.MANIFEST).write_text(json.dumps(manifest))
+    (tmp_path / runfolder.MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(SystemExit) as err:
         reproduce.main(["--tables-from", str(tmp_path), "--only", "main-paper"])
     assert err.value.code == 2
@@ -190,7 +191,7 @@ def test_results_md_blocks_are_what_the_committed_folder_generates(capsys):
     committed ``results/reproduce`` (read only) gives the same text, block by block."""
     root = pathlib.Path(__file__).resolve().parents[1]
     folder = root / "results" / "reproduce"
-    if not (folder / runs.MANIFEST).is_file():
+    if not (folder / runfolder.MANIFEST).is_file():
         pytest.skip("no committed reproduce folder")
     assert reproduce.main(["--tables-from", str(folder)]) == 0
     out = capsys.readouterr().out

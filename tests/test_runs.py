@@ -1,4 +1,4 @@
-"""The one run-folder protocol (experiments.runs, experiments.cli.prepare).
+"""The one run-folder protocol (agents.runfolder, experiments.cli.prepare).
 
 A hypothesis state machine drives two toy commands over a few folders with random
 sequences of new runs, work, kills, resumes with and without options, deleted and
@@ -23,7 +23,8 @@ from hypothesis import settings
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
 from agents import runfolder
-from experiments import cli, runs
+from experiments import cli
+from jaxflow import files
 
 COMMANDS = ("toy.alpha", "toy.beta")
 CHECKPOINT = "checkpoint.msgpack"
@@ -83,7 +84,7 @@ class RunFolders(RuleBasedStateMachine):
         before = snapshot(path)
         argv = ["--run-dir", str(path), "--episodes", str(episodes)]
         if name in self.model or name in self.foreign:
-            with pytest.raises(runs.RunError) as err:
+            with pytest.raises(runfolder.RunError) as err:
                 cli.prepare(toy_parser(), argv, command, build=build)
             assert str(path) in str(err.value) and "\n" not in str(err.value)
             assert snapshot(path) == before  # a refused run writes nothing
@@ -91,7 +92,7 @@ class RunFolders(RuleBasedStateMachine):
         prep = cli.prepare(toy_parser(), argv, command, build=build)
         run = prep.start(total=episodes)
         assert run.manifest["command"] == command
-        assert json.loads((path / runs.MANIFEST).read_text())["state"]["done"] == 0
+        assert json.loads((path / runfolder.MANIFEST).read_text())["state"]["done"] == 0
         self.model[name] = dict(
             command=command,
             done=0,
@@ -138,7 +139,7 @@ class RunFolders(RuleBasedStateMachine):
             or (m["done"] > 0 and m["checkpoint"] != "ok")
         )
         if refused:
-            with pytest.raises(runs.RunError) as err:
+            with pytest.raises(runfolder.RunError) as err:
                 prep = cli.prepare(toy_parser(), argv, command, build=build)
                 if prep.run.done:
                     prep.run.require(CHECKPOINT, reader=read_checkpoint)
@@ -162,7 +163,7 @@ class RunFolders(RuleBasedStateMachine):
             assert prep.run.require(CHECKPOINT, reader=read_checkpoint) == m["done"]
         for _ in range(min(work, m["episodes"] - m["done"])):
             m["done"] += 1
-            runs.atomic_write_text(path / CHECKPOINT, f"{command}:{m['done']}:END")
+            files.atomic_write(path / CHECKPOINT, f"{command}:{m['done']}:END")
             run.progress(m["done"], files=[CHECKPOINT])
             m["checkpoint"] = "ok"
 
@@ -191,7 +192,7 @@ class RunFolders(RuleBasedStateMachine):
         m = self.model.get(name)
         if m is None:
             return
-        p = self.folder(name) / runs.MANIFEST
+        p = self.folder(name) / runfolder.MANIFEST
         p.write_text(p.read_text()[:40])
         m["manifest"] = "bad"
 
@@ -201,7 +202,7 @@ class RunFolders(RuleBasedStateMachine):
         for name, m in self.model.items():
             if m["manifest"] != "ok":
                 continue
-            manifest = json.loads((self.folder(name) / runs.MANIFEST).read_text())
+            manifest = json.loads((self.folder(name) / runfolder.MANIFEST).read_text())
             assert manifest["command"] == m["command"]
             assert manifest["state"]["done"] == m["done"]
             assert manifest["settings"]["episodes"] == m["episodes"]
@@ -212,7 +213,7 @@ class RunFolders(RuleBasedStateMachine):
         for name in self.foreign:
             assert (self.folder(name) / "notes.txt").read_text() == "my thesis"
             if name not in self.model:
-                assert not (self.folder(name) / runs.MANIFEST).exists()
+                assert not (self.folder(name) / runfolder.MANIFEST).exists()
 
 
 TestRunFolders = RunFolders.TestCase
@@ -241,7 +242,8 @@ def test_typed_option_equal_to_default_is_still_judged(tmp_path):
         build=build,
     )
     prep.start()
-    with pytest.raises(runs.RunError, match="--episodes is 2 in the run folder but 4"):
+    with pytest.raises(runfolder.RunError,
+        match="--episodes is 2 in the run folder but 4"):
         cli.prepare(
             toy_parser(),
             ["--resume", str(tmp_path / "r"), "--episodes", "4"],
@@ -260,7 +262,7 @@ def test_settings_rebuilt_differently_are_refused(tmp_path):
     def build_v2(args):
         return {**build(args), "lr": 3e-4}
 
-    with pytest.raises(runs.RunError, match="setting 'lr'"):
+    with pytest.raises(runfolder.RunError, match="setting 'lr'"):
         cli.prepare(
             toy_parser(), ["--resume", str(tmp_path / "r")], "toy.alpha", build=build_v2
         )
@@ -273,27 +275,28 @@ def test_failure_is_recorded_with_its_line(tmp_path):
     with pytest.raises(FloatingPointError), prep.start() as run:
         run.progress(1)
         raise FloatingPointError("critic loss is NaN\nsecond line")
-    state = json.loads((tmp_path / "r" / runs.MANIFEST).read_text())["state"]
+    state = json.loads((tmp_path / "r" / runfolder.MANIFEST).read_text())["state"]
     assert state["status"] == "failed"
     assert state["error"] == "FloatingPointError: critic loss is NaN"
 
 
 def test_output_file_checks(tmp_path):
-    with pytest.raises(runs.RunError, match="is a directory"):
-        runs.check_output_file(tmp_path, "--json")
-    with pytest.raises(runs.RunError, match="does not exist"):
-        runs.check_output_file(tmp_path / "no" / "x.json", "--json")
-    assert runs.check_output_file(tmp_path / "x.json", "--json") == tmp_path / "x.json"
+    with pytest.raises(runfolder.RunError, match="is a directory"):
+        runfolder.check_output_file(tmp_path, "--json")
+    with pytest.raises(runfolder.RunError, match="does not exist"):
+        runfolder.check_output_file(tmp_path / "no" / "x.json", "--json")
+    out = tmp_path / "x.json"
+    assert runfolder.check_output_file(out, "--json") == out
 
 
 def test_memory_check_names_the_numbers():
-    with pytest.raises(runs.RunError, match=r"needs about 1024\.0 GiB"):
-        runs.check_memory(2**40, "100000 seeds x (buffer + flow)")
-    runs.check_memory(2**20, "a small run")
+    with pytest.raises(runfolder.RunError, match=r"needs about 1024\.0 GiB"):
+        runfolder.check_memory(2**40, "100000 seeds x (buffer + flow)")
+    runfolder.check_memory(2**20, "a small run")
 
 
 def test_two_folders_refused(tmp_path):
-    with pytest.raises(runs.RunError, match="not two folders"):
+    with pytest.raises(runfolder.RunError, match="not two folders"):
         cli.prepare(
             toy_parser(),
             ["--resume", str(tmp_path / "a"), "--run-dir", str(tmp_path / "b")],
@@ -304,21 +307,18 @@ def test_two_folders_refused(tmp_path):
 
 def test_resume_of_a_folder_without_a_manifest(tmp_path):
     (tmp_path / "notes.txt").write_text("x")
-    with pytest.raises(runs.RunError, match="no manifest .*; not a run folder of toy"):
-        runs.open_resume(tmp_path, "toy.alpha")
+    with pytest.raises(runfolder.RunError,
+        match="no manifest .*; not a run folder of toy"):
+        runfolder.open_resume(tmp_path, "toy.alpha")
 
 
-def test_runs_is_agents_runfolder(monkeypatch):
-    """experiments.runs re-exports agents.runfolder (the same objects); its
-    check_memory reads runs.total_memory, so a test can patch it there."""
-    for name in runs.__all__:
-        if name != "check_memory":
-            assert getattr(runs, name) is getattr(runfolder, name), name
-    assert runs._json_value is runfolder.json_value
-    assert cli.HelpFormatter is runfolder.HelpFormatter
-    monkeypatch.setattr(runs, "total_memory", lambda: 2**30)
-    with pytest.raises(runs.RunError, match=r"this machine has 1\.0 GiB"):
-        runs.check_memory(2**30, "a run")
+def test_check_memory_reads_the_machines_memory_at_call_time(monkeypatch):
+    """check_memory looks total_memory up when it is called, so a patched one (a
+    small machine) is what it compares with."""
+    monkeypatch.setattr(runfolder, "total_memory", lambda: 2**30)
+    with pytest.raises(runfolder.RunError, match=r"this machine has 1\.0 GiB"):
+        runfolder.check_memory(2**30, "a run")
+    runfolder.check_memory(2**29, "a run")  # 0.5 GiB of 1 GiB: under 80 %
 
 
 def test_live_pid_of_another_program_is_no_run():
@@ -331,10 +331,11 @@ def test_live_pid_of_another_program_is_no_run():
             "host": socket.gethostname(),
             "pid": sleeper.pid,
         }
-        assert runs.live_pid(manifest) is None
-        assert runs.live_pid(manifest, program=None) == sleeper.pid
+        assert runfolder.live_pid(manifest) is None
+        assert runfolder.live_pid(manifest, program=None) == sleeper.pid
         assert (
-            runs.live_pid({**manifest, "state": {"status": "failed"}}, program=None)
+            runfolder.live_pid({**manifest, "state": {"status": "failed"}},
+                program=None)
             is None
         )
     finally:

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from runhelp import forbid, manifest
 
-from experiments import convergence, grid_study, runs, simulate, static_sweep
+from agents import runfolder
+from experiments import convergence, grid_study, simulate, static_sweep
 from experiments.settings import SettingsError
 
 FLOW = ["--preset", "published_code", "--cells-per-d", "8", "--domain", "8x4"]
@@ -141,8 +142,8 @@ def test_simulate_run_refuses_what_is_not_its_settings():
 
 def test_the_sweeps_flow_is_the_learning_commands_flow():
     """Without --dt the sweep takes the learning commands' step (whole steps per
-    0.12 D/U control interval), so ``flow_control.sweep_reference`` finds it."""
-    from experiments.flow_control import Settings
+    0.12 D/U control interval), so ``flow_reference.sweep_reference`` finds it."""
+    from experiments.flow_settings import Settings
 
     for cells in (8, 16, 24, 32):
         args = static_sweep.build_parser().parse_args(
@@ -209,12 +210,12 @@ def test_sweep_refuses_folders_and_outputs_first(
             "not two folders", capsys)
     refused(static_sweep.main, ["--resume", str(foreign)], "manifest", capsys)
     # memory: a batch of flows this machine cannot hold, with the numbers
-    real = runs.total_memory
-    monkeypatch.setattr(runs, "total_memory", lambda: 2**30)
+    real = runfolder.total_memory
+    monkeypatch.setattr(runfolder, "total_memory", lambda: 2**30)
     refused(static_sweep.main, SWEEP + ["--run-dir", str(new), "--n", "101",
                                         "--batch", "10201"],
             "--batch 10201 flows x (64 x 32 cells) needs about", capsys)
-    monkeypatch.setattr(runs, "total_memory", real)
+    monkeypatch.setattr(runfolder, "total_memory", real)
     monkeypatch.setenv("JAXFLOW_CACHE", str(foreign / "notes.txt"))
     refused(static_sweep.main, SWEEP + ["--run-dir", str(new)], "not a directory",
             capsys)
@@ -279,7 +280,7 @@ def test_a_damaged_sweep_is_not_silently_restarted(
     elif damage == "columns":
         table.write_text(text.replace("cd_mean", "cd_avg", 1))
     elif damage == "manifest":
-        (folder / runs.MANIFEST).write_text('{"command": "experiments.static_sw')
+        (folder / runfolder.MANIFEST).write_text('{"command": "experiments.static_sw')
     refused(static_sweep.main, ["--resume", str(folder)], message, capsys)
 
 

@@ -19,7 +19,7 @@ from agents import checkpoint
 from agents.tank.agent import TankAgent
 from agents.tank.config import ServeConfig
 from agents.tank.refusal import Refused
-from jaxflow import filters, paper
+from jaxflow import files, filters, paper
 from jaxflow.tank import protocol
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -368,7 +368,7 @@ def test_clean_stale_temps_removes_only_dead_writers_files(tmp_path):
         unrelated = folder / ".notes.tmp-x"
         for path in (dead, mine, other, top, unrelated):
             path.write_bytes(b"half a checkpoint")
-        assert checkpoint.clean_stale_temps(tmp_path) == sorted([dead, top])
+        assert files.clean_stale_temps(tmp_path) == sorted([dead, top])
         assert mine.exists() and other.exists() and unrelated.exists()
         assert not dead.exists() and not top.exists()
         # The checkpoint beside them is intact.
@@ -389,15 +389,15 @@ def test_atomic_write_names_its_temp_file_as_clean_stale_temps_reads_it(
 
     monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(KeyboardInterrupt):
-        checkpoint.atomic_write(tmp_path / "checkpoint.msgpack", b"abc")
+        files.atomic_write(tmp_path / "checkpoint.msgpack", b"abc")
     monkeypatch.undo()
     left = [p.name for p in tmp_path.iterdir()]
     assert left == [f".checkpoint.msgpack.tmp-{os.getpid()}"]
     # Ours (alive) is kept; the same file of a dead process is removed.
-    assert checkpoint.clean_stale_temps(tmp_path) == []
+    assert files.clean_stale_temps(tmp_path) == []
     stale = tmp_path / f".checkpoint.msgpack.tmp-{_dead_pid()}"
     (tmp_path / left[0]).rename(stale)
-    assert checkpoint.clean_stale_temps(tmp_path) == [stale]
+    assert files.clean_stale_temps(tmp_path) == [stale]
 
 
 # -- the import rule ----------------------------------------------------------------

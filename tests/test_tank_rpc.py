@@ -27,7 +27,8 @@ import xmlrpc.client
 import pytest
 import servers
 
-from experiments import runs, tank_control
+from agents import runfolder
+from experiments import tank_control
 from experiments import tank_drag_reduction as tdr
 from jaxflow.tank import emulator as te
 from jaxflow.tank import protocol, rpc
@@ -171,7 +172,7 @@ def test_a_run_refused_mid_way_keeps_both_tokens_out_of_its_folder(
     assert rc == 1, err
     assert len(tanks) == 2  # the tank was restarted
     assert "HTTP 401" in err and "--token-file" in err and "--resume" in err, err
-    m = runs.read_json(run / runs.MANIFEST, "manifest")
+    m = runfolder.read_json(run / runfolder.MANIFEST, "manifest")
     assert m["state"]["status"] == "failed" and "401" in m["state"]["error"]
     assert m["options"]["token"] is None and "--token-file" in m["argv"]
     assert folder_leaks(run, token_a, token_b) == {}

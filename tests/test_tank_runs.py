@@ -18,10 +18,10 @@ import pytest
 from fake_tank import serve as fake_tank
 from runhelp import forbid, manifest
 
-from agents import serve
+from agents import runfolder, serve
 from agents.runfolder import RunError
 from agents.tank.config import ServeConfig
-from experiments import bench_tank, runs, tank_control, tank_study
+from experiments import bench_tank, tank_control, tank_study
 from experiments import tank_drag_reduction as tdr
 from experiments.settings import SettingsError
 from experiments.tank_control import TankLink, TankSettings
@@ -102,11 +102,11 @@ def test_the_manifest_comes_first_and_records_the_run(partial):
     assert m["tank"]["protocol"] == "T1" and m["link"]["url"].startswith("http://")
     assert m["packages"]["jax"] and m["scheme"]
     # The token is never stored: neither as an option nor in the command line.
-    assert "s3cret" not in (partial / runs.MANIFEST).read_text()
+    assert "s3cret" not in (partial / runfolder.MANIFEST).read_text()
     assert "--token" not in m["argv"]
     # The seed folders belong to the run: no manifest of their own.
     assert (partial / "seed-0" / tank_control.SEED_INFO).is_file()
-    assert not (partial / "seed-0" / runs.MANIFEST).exists()
+    assert not (partial / "seed-0" / runfolder.MANIFEST).exists()
 
 
 def test_resume_finishes_the_run_and_keeps_its_records(finished):
@@ -427,7 +427,7 @@ def test_study_resumes_the_interrupted_task_only(finished, tmp_path, monkeypatch
             run_dir.mkdir()
             m = manifest(source)
             m["state"].update(status="failed", done=0, files=[])
-            (run_dir / runs.MANIFEST).write_text(json.dumps(m))
+            (run_dir / runfolder.MANIFEST).write_text(json.dumps(m))
             raise TankLinkLost("lost the tank at http://x/: tank.step failed")
         if not resume or not (run_dir / "summary.json").is_file():
             shutil.copytree(source, run_dir, dirs_exist_ok=True)
@@ -523,7 +523,7 @@ def test_serve_refuses_a_used_or_foreign_folder(tmp_path):
     m = manifest(tmp_path / "a")
     m["state"]["status"], m["pid"], m["host"] = "running", os.getppid(), \
         socket.gethostname()
-    (tmp_path / "a" / runs.MANIFEST).write_text(json.dumps(m))
+    (tmp_path / "a" / runfolder.MANIFEST).write_text(json.dumps(m))
     with pytest.raises(RunError, match="still serving it"):
         serve.AgentServer(config, warm_up=False, resume=True)
 
@@ -555,11 +555,11 @@ def test_serve_bad_folders_exit_2(setup, argv, words, tmp_path, capsys, monkeypa
         (d / "notes.txt").write_text("x")
     elif setup == "foreign":
         d.mkdir()
-        (d / runs.MANIFEST).write_text(
+        (d / runfolder.MANIFEST).write_text(
             '{"command": "experiments.tank_drag_reduction", "state": {}}')
     elif setup == "corrupt":
         d.mkdir()
-        (d / runs.MANIFEST).write_text("{")
+        (d / runfolder.MANIFEST).write_text("{")
     argv = [a.replace("{d}", str(d)) for a in argv]
     line = refused(serve.main, ["--port", "0", *argv], capsys)
     assert words in line, line

@@ -11,9 +11,7 @@ import csv
 import io
 from pathlib import Path
 
-import numpy as np
-
-from agents import checkpoint
+from jaxflow import files
 
 METRICS_FIELDS = (
     "episode",
@@ -31,9 +29,7 @@ METRICS_FIELDS = (
 
 def write_npz(path: Path, arrays: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    checkpoint.atomic_write(path, buf.getvalue())
+    files.atomic_npz(path, arrays)
 
 
 def append_metrics(path: Path, row: dict) -> None:
@@ -44,4 +40,4 @@ def append_metrics(path: Path, row: dict) -> None:
     if not old:
         writer.writeheader()
     writer.writerow({k: row[k] for k in METRICS_FIELDS})
-    checkpoint.atomic_write(path, (old + out.getvalue()).encode())
+    files.atomic_write(path, (old + out.getvalue()).encode())

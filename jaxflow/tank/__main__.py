@@ -14,7 +14,7 @@ import os
 import signal
 import sys
 
-from jaxflow import paper
+from jaxflow import files, paper
 from jaxflow.tank import rpc
 from jaxflow.tank.cfd import CFD_PRESETS, MIN_CELLS_PER_D, CfdBackend
 from jaxflow.tank.emulator import TankEmulator
@@ -387,10 +387,7 @@ def _main_drive(args, p) -> int:
     except KeyboardInterrupt:
         return 130
     if args.json is not None:
-        tmp = f"{args.json}.tmp-{os.getpid()}"
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(results, f, indent=2)
-        os.replace(tmp, args.json)
+        files.atomic_write(args.json, json.dumps(results, indent=2))
     return 0
 
 
