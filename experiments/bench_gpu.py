@@ -38,8 +38,8 @@ import tempfile
 import time
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import cli
-from experiments.settings import SettingsError
 from jaxflow import paper
 
 #: The options whose defaults depend on the device: on a GPU (or any accelerator)...

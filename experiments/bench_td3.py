@@ -35,10 +35,10 @@ import numpy as np
 
 from agents import buffer as replay
 from agents import runfolder
+from agents.settings import SettingsError
 from agents.td3 import TD3Config, TD3Params, make_td3, seed_keys, vmap_axes
 from agents.trainer import seed_vmapped_update
 from experiments import cli
-from experiments.settings import SettingsError
 from jaxflow import paper
 
 

@@ -29,8 +29,8 @@ import time
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import cli
-from experiments.settings import SettingsError
 from jaxflow import paper
 
 

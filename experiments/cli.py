@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from agents import runfolder
-from experiments.settings import SettingsError
+from agents.settings import SettingsError
 from jaxflow import config, paper
 
 #: The coarsest grid the tests and small runs use: a control cylinder (d = D/8) then

@@ -34,8 +34,8 @@ import pathlib
 import sys
 
 from agents import runfolder
+from agents.settings import SettingsBase, SettingsError
 from experiments import cli, simulate
-from experiments.settings import SettingsBase, SettingsError
 from jaxflow import files, validate
 
 COMMAND = "experiments.convergence"

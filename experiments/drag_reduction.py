@@ -221,8 +221,8 @@ def check_before_computing(settings, args) -> None:
     do not split evenly over the devices (of every process)."""
     import jax
 
+    from agents.settings import SettingsError
     from experiments.flow_reference import find_reference
-    from experiments.settings import SettingsError
 
     settings.check_memory()
     find_reference(settings, args.reference)
@@ -235,8 +235,8 @@ def check_before_computing(settings, args) -> None:
 
 
 def settings_from_args(args):
+    from agents.settings import SettingsError
     from experiments.flow_settings import Settings
-    from experiments.settings import SettingsError
 
     if args.case is not None and (args.reward is not None or args.filter is not None):
         raise SettingsError(

@@ -45,6 +45,7 @@ import time
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsError, require
 from experiments.flow_experiment import (
     Experiment,
     action_times,
@@ -69,7 +70,6 @@ from experiments.flow_settings import (
     manifest_extra,
     options_of,
 )
-from experiments.settings import SettingsError, require
 from jaxflow import files, validate
 
 #: Snapshots of the flow at the end of these episodes (Fan et al., Fig. 5b).

@@ -11,9 +11,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from agents.settings import require
 from experiments.flow_records import history_template
 from experiments.flow_settings import Settings
-from experiments.settings import require
 from jaxflow.envs.cylinders import REWARD_PARAMS
 
 if TYPE_CHECKING:

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from experiments.settings import SettingsError
+from agents.settings import SettingsError
 from jaxflow import files, validate
 
 if TYPE_CHECKING:

@@ -17,9 +17,9 @@ import os
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsBase, SettingsError
 from experiments import cli
 from experiments.cli import MIN_CELLS_PER_D
-from experiments.settings import SettingsBase, SettingsError
 from jaxflow import paper, validate
 from jaxflow.envs.cylinders import CASES, FILTERS, PRESETS, REWARDS
 

@@ -27,8 +27,8 @@ from __future__ import annotations
 import math
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import cli
-from experiments.settings import SettingsError
 from jaxflow import paper
 
 #: The resolutions studied by default (cells per D).

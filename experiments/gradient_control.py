@@ -56,6 +56,7 @@ import time
 import numpy as np
 
 from agents import runfolder
+from agents.settings import require
 from experiments import cli
 from experiments.gradient_policy import (
     COMMANDS,
@@ -74,7 +75,6 @@ from experiments.gradient_policy import (
     train_policy,
     windows_extra,
 )
-from experiments.settings import require
 from jaxflow import files, paper
 from jaxflow.envs.cylinders import PRESETS
 

@@ -39,10 +39,10 @@ import time
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsBase, SettingsError, require
 from experiments import cli
 from experiments.flow_records import read_metrics, write_rows
 from experiments.flow_reference import sweep_reference
-from experiments.settings import SettingsBase, SettingsError, require
 from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 

@@ -28,8 +28,8 @@ import sys
 import time
 
 from agents import runfolder
+from agents.settings import SettingsBase, SettingsError
 from experiments import cli
-from experiments.settings import SettingsBase, SettingsError
 from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 

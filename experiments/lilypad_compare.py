@@ -27,9 +27,9 @@ import pathlib
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import cli
 from experiments.momentum_balance import flow_config
-from experiments.settings import SettingsError
 from jaxflow import paper
 
 #: The snapshot's geometry: the published code's g/D = 0.2.

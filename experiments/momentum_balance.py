@@ -22,8 +22,8 @@ import sys
 import time
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import cli
-from experiments.settings import SettingsError
 from jaxflow import paper
 
 

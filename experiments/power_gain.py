@@ -58,8 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def settings_from_args(args):
+    from agents.settings import SettingsError
     from experiments.flow_settings import Settings
-    from experiments.settings import SettingsError
 
     c_f = args.c_f
     if c_f == "tank":

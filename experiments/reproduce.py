@@ -36,8 +36,8 @@ import time
 from collections.abc import Callable
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import cli
-from experiments.settings import SettingsError
 from jaxflow import files
 
 COMMAND = "experiments.reproduce"

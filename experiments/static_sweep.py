@@ -37,8 +37,8 @@ import time
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsBase, SettingsError
 from experiments import cli
-from experiments.settings import SettingsBase, SettingsError
 from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 

@@ -38,6 +38,7 @@ import time
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsBase, SettingsError, require
 from experiments import cli
 from experiments.flow_experiment import td3_params
 from experiments.flow_records import (
@@ -48,7 +49,6 @@ from experiments.flow_records import (
     write_metrics,
     write_trace,
 )
-from experiments.settings import SettingsBase, SettingsError, require
 from jaxflow import files, paper, validate
 from jaxflow.envs.cylinders import CASES, REWARD_PARAMS
 

@@ -34,8 +34,8 @@ from __future__ import annotations
 import sys
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import cli
-from experiments.settings import SettingsError
 from jaxflow import paper
 from jaxflow.envs.cylinders import CASES
 from jaxflow.tank import rpc

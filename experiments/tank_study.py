@@ -34,8 +34,8 @@ import sys
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsBase
 from experiments import cli
-from experiments.settings import SettingsBase
 from jaxflow import files, paper
 from jaxflow.envs.cylinders import CASES
 

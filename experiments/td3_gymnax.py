@@ -47,8 +47,8 @@ import time
 import numpy as np
 
 from agents import runfolder
+from agents.settings import SettingsBase, SettingsError, require
 from experiments import cli
-from experiments.settings import SettingsBase, SettingsError, require
 from jaxflow import files, paper, validate
 
 COMMAND = "experiments.td3_gymnax"

@@ -8,10 +8,10 @@ from flows import tiny_three
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from agents.settings import SettingsError
 from agents.td3 import TD3Config, TD3Params
 from agents.trainer import TrainConfig
 from experiments.flow_settings import Settings
-from experiments.settings import SettingsError
 from jaxflow.config import paper
 from jaxflow.envs.cylinders import CylinderTask, EnvParams
 

@@ -8,8 +8,8 @@ import math
 import jax
 import pytest
 
+from agents.settings import SettingsError
 from experiments import bench_gpu
-from experiments.settings import SettingsError
 
 #: A 64 x 32 grid and a job of 2 x 50 actions whose updates start in episode 1.
 TINY = ["--cells-per-d", "8", "--domain", "8x4", "--steps", "4", "--repeats", "2"]

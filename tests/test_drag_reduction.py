@@ -20,6 +20,7 @@ from flax import serialization
 from runhelp import COARSE_TASK, wake_cache
 
 from agents import checkpoint
+from agents.settings import SettingsError
 from experiments import (
     drag_reduction,
     flow_control,
@@ -30,7 +31,6 @@ from experiments import (
     power_gain,
 )
 from experiments.flow_settings import Settings
-from experiments.settings import SettingsError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # runhelp.COARSE_TASK: 9 actions per episode, the late window t >= 1.75 its last 3.

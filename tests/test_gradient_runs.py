@@ -13,6 +13,7 @@ import pytest
 from runhelp import forbid
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import gradient_control
 from experiments.gradient_policy import (
     PolicySettings,
@@ -23,7 +24,6 @@ from experiments.gradient_policy import (
     run_windows,
     td3_comparison,
 )
-from experiments.settings import SettingsError
 from jaxflow import paper
 
 TINY = ["--cells-per-d", "8", "--t-start", "1"]

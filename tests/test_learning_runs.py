@@ -13,6 +13,7 @@ from flax import serialization
 from runhelp import COARSE_TASK, forbid, wake_cache
 
 from agents import checkpoint, runfolder
+from agents.settings import SettingsError
 from experiments import (
     drag_reduction,
     flow_control,
@@ -21,7 +22,6 @@ from experiments import (
     power_gain,
 )
 from experiments.flow_settings import Settings
-from experiments.settings import SettingsError
 
 SMALL = [
     *COARSE_TASK,

@@ -18,8 +18,8 @@ import pytest
 from runhelp import forbid, manifest
 
 from agents import runfolder
+from agents.settings import SettingsError
 from experiments import convergence, grid_study, simulate, static_sweep
-from experiments.settings import SettingsError
 
 FLOW = ["--preset", "published_code", "--cells-per-d", "8", "--domain", "8x4"]
 SIMULATE = [*FLOW, "--no-progress"]

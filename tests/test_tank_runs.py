@@ -20,10 +20,10 @@ from runhelp import forbid, manifest
 
 from agents import runfolder, serve
 from agents.runfolder import RunError
+from agents.settings import SettingsError
 from agents.tank.config import ServeConfig
 from experiments import bench_tank, tank_control, tank_study
 from experiments import tank_drag_reduction as tdr
-from experiments.settings import SettingsError
 from experiments.tank_control import TankLink, TankSettings
 from jaxflow.envs import cylinders
 from jaxflow.tank.env import TankLinkLost

@@ -1,5 +1,8 @@
 """One validated base for every command's settings (flow, tank, gradient, gymnax).
 
+It lives in ``agents/`` beside the run-folder rules (``agents.runfolder``), which
+store a command's settings in its manifest and compare them on ``--resume``.
+
 A settings class is a frozen dataclass deriving from :class:`SettingsBase`. Before its
 own range checks, the base checks every field against its annotation: ``bool`` fields
 take only bools (``one_action="yes"`` is refused), ``int`` fields integers (numpy ones
