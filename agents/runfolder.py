@@ -57,6 +57,7 @@ from collections.abc import Iterable, Sequence
 from importlib import metadata as importlib_metadata
 
 from jaxflow import files
+from jaxflow.wake import SCHEME_VERSION
 
 MANIFEST = "config.json"
 #: Packages whose versions every manifest records.
@@ -418,8 +419,6 @@ def new_manifest(
     extra: dict | None = None,
 ) -> dict:
     """The manifest of a new run (status ``running``, nothing done), not written."""
-    from jaxflow.wake import SCHEME_VERSION
-
     return {
         "command": command,
         "argv": list(argv) if argv is not None else None,
@@ -505,7 +504,6 @@ def open_resume(path, command: str) -> Run:
     readable, with every file it needs, not run by a live process."""
     manifest = read_manifest(path, command)
     path = pathlib.Path(path)
-    from jaxflow.wake import SCHEME_VERSION
 
     if (
         manifest.get("scheme") != SCHEME_VERSION

@@ -14,7 +14,7 @@ Two measures, on jax's default device (the first one where there are several):
   per second of the whole batch) and as a ratio to the one flow's number. A batch that
   would not fit in the device's memory (its bytes per flow from XLA's memory analysis
   of the batch of one, else an estimate) is reported as skipped, not run.
-* ``episodes``: the main job's episode time (``experiments.flow_control.run``, in a
+* ``episodes``: the main job's episode time (``experiments.flowrl.training.run``, in a
   temporary folder, no static reference) for each seed count in ``--seeds-list``,
   each episode's time the trainer's own ``wall_s`` (acting, storing, the critic
   updates, the checkpoint and the records). Episode 1 compiles the acting and the
@@ -217,10 +217,10 @@ def _counts(name: str, values, what: str) -> None:
 
 
 def episode_settings(args: argparse.Namespace, values: dict, seeds: int, episodes: int):
-    """The main job's settings (``experiments.flow_control.Settings``) for ``seeds``
+    """The main job's settings (``experiments.flowrl.training.Settings``) for ``seeds``
     seeds and ``episodes`` episodes, checked with their flow; one
     :class:`SettingsError` line."""
-    from experiments.flow_settings import Settings
+    from experiments.flowrl.settings import Settings
 
     changes = dict(
         preset=args.preset,
@@ -529,8 +529,8 @@ def time_episodes(args, plan: dict, per_flow: int, have: int) -> list[dict]:
     too big for the device skipped."""
     import jax
 
-    from experiments.flow_control import run as train
-    from experiments.flow_records import read_metrics
+    from experiments.flowrl.records import read_metrics
+    from experiments.flowrl.training import run as train
 
     rows, first_per_seed = [], None
     for seeds in plan["values"]["seeds_list"]:

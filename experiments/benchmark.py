@@ -253,9 +253,9 @@ TRAIN_FLOW_FIELDS = {
 
 
 def train_settings(args):
-    """The main job's settings (``experiments.flow_control.Settings``), checked with
+    """The main job's settings (``experiments.flowrl.training.Settings``), checked with
     its flow before anything is computed; one :class:`SettingsError` line."""
-    from experiments.flow_settings import Settings
+    from experiments.flowrl.settings import Settings
 
     if args.compare_episodes < 2:
         raise SettingsError(
@@ -283,7 +283,7 @@ def train_settings(args):
             continue
         if name not in fields:
             raise SettingsError(
-                f"--{dest}: the main job's settings (experiments.flow_control) have "
+                f"--{dest}: the main job's settings (experiments.flowrl.training) have "
                 f"no {name!r} yet"
             )
         changes[name] = value
@@ -303,7 +303,7 @@ def bare_acting_s(settings, repeats: int = 2) -> float:
     import jax
     import jax.numpy as jnp
 
-    from experiments.flow_experiment import Experiment
+    from experiments.flowrl.experiment import Experiment
 
     exp = Experiment(settings, progress=False)
     env, params = exp.env, exp.env_params
@@ -343,8 +343,8 @@ def bench_train(args) -> dict:
     """
     import tempfile
 
-    from experiments.flow_control import run
-    from experiments.flow_records import read_metrics
+    from experiments.flowrl.records import read_metrics
+    from experiments.flowrl.training import run
 
     base = train_settings(args)
 

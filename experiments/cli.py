@@ -28,12 +28,10 @@ from collections.abc import Callable, Sequence
 
 from agents import runfolder
 from agents.settings import SettingsError
-from jaxflow import config, paper
-
-#: The coarsest grid the tests and small runs use: a control cylinder (d = D/8) then
-#: spans one cell. Fewer cells per D do not resolve the bodies at all.
-MIN_CELLS_PER_D = 8
-
+from jaxflow import config, paper, validate
+from jaxflow.bodies import IMMERSIONS
+from jaxflow.envs.cylinders import PRESETS
+from jaxflow.wake import CacheError
 
 #: The module docstring as written, and every option's default (agents.runfolder's,
 #: the one ``--help`` of every command, agents.serve's too).
@@ -103,21 +101,23 @@ def float_list(text: str) -> tuple[float, ...]:
 
 
 def cells_per_d(text: str) -> int:
-    """An integer number of cells per D, at least :data:`MIN_CELLS_PER_D`."""
+    """An integer number of cells per D, at least
+    :data:`jaxflow.config.MIN_CELLS_PER_D`."""
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < MIN_CELLS_PER_D:
+    if value < config.MIN_CELLS_PER_D:
         raise argparse.ArgumentTypeError(
             f"{value} cells per D do not resolve the bodies (a control cylinder, "
-            f"d = D/8, needs >= {MIN_CELLS_PER_D}: one cell)"
+            f"d = D/8, needs >= {config.MIN_CELLS_PER_D}: one cell)"
         )
     return value
 
 
 def cells_list(text: str) -> tuple[int, ...]:
-    """A comma list of resolutions, each at least :data:`MIN_CELLS_PER_D`."""
+    """A comma list of resolutions, each at least
+    :data:`jaxflow.config.MIN_CELLS_PER_D`."""
     values = int_list(text)
     for v in values:
         cells_per_d(str(v))
@@ -396,8 +396,6 @@ def add_point_window_arguments(g) -> None:
 def check_point_window(s) -> None:
     """The window of :func:`add_point_window_arguments` in settings ``s``: a start
     from the developed wake (``t_start > 0``), ``t_settle >= 0``, ``t_average > 0``."""
-    from jaxflow import validate
-
     if not s.t_start > 0:
         raise SettingsError(
             f"t_start must be > 0 (every point starts from the developed wake "
@@ -444,8 +442,6 @@ def add_flow_arguments(
     """The flow's options: ``--preset`` (if ``presets``), ``--cells-per-d`` (one value,
     or a comma list with ``cells="list"``), ``--re``, ``--domain LxH``,
     ``--immersion``, ``--dt``."""
-    from jaxflow.bodies import IMMERSIONS
-
     g = p.add_argument_group("flow")
     if presets:
         g.add_argument(
@@ -460,7 +456,7 @@ def add_flow_arguments(
             type=cells_list,
             default=cells_default,
             metavar="N[,N...]",
-            help=f"cells per D, a comma list (each >= {MIN_CELLS_PER_D})",
+            help=f"cells per D, a comma list (each >= {config.MIN_CELLS_PER_D})",
         )
     else:
         g.add_argument(
@@ -468,7 +464,7 @@ def add_flow_arguments(
             type=cells_per_d,
             default=cells_default,
             metavar="N",
-            help=f"cells per D (>= {MIN_CELLS_PER_D})",
+            help=f"cells per D (>= {config.MIN_CELLS_PER_D})",
         )
     g.add_argument(
         "--re",
@@ -528,22 +524,9 @@ def build_flow(make, changes: dict, *, interval: float | None = None):
         raise SettingsError(str(err)) from None
 
 
-def flow_options(source) -> dict:
-    """The ``FlowConfig`` changes of the ``re``, ``domain`` and ``immersion`` of
-    ``source`` (parsed options or a command's settings; unset ones left out)."""
-    changes = {}
-    if getattr(source, "re", None) is not None:
-        changes["re"] = source.re
-    if getattr(source, "domain", None) is not None:
-        changes["length"], changes["height"] = source.domain
-    if getattr(source, "immersion", None) is not None:
-        changes["immersion"] = source.immersion
-    return changes
-
-
 def flow_changes(args) -> dict:
     """The ``FlowConfig`` changes the flow options ask for (unset ones left out)."""
-    changes = flow_options(args)
+    changes = config.option_changes(args)
     if getattr(args, "dt", None) is not None:
         changes["dt"] = args.dt
     return changes
@@ -551,12 +534,9 @@ def flow_changes(args) -> dict:
 
 def check_flow_fields(settings) -> None:
     """The flow options every command's settings share, where it has them:
-    ``preset``, ``cells_per_d`` (one or a tuple, each >= :data:`MIN_CELLS_PER_D`),
-    ``domain``, ``immersion``, ``projections``."""
-    from jaxflow import validate
-    from jaxflow.bodies import IMMERSIONS
-    from jaxflow.envs.cylinders import PRESETS
-
+    ``preset``, ``cells_per_d`` (one or a tuple, each >=
+    :data:`jaxflow.config.MIN_CELLS_PER_D`), ``domain``, ``immersion``,
+    ``projections``."""
     def one_of(name, choices):
         value = getattr(settings, name, None)
         if value is not None:
@@ -567,7 +547,9 @@ def check_flow_fields(settings) -> None:
     one_of("projections", (1, 2))
     cells = settings.cells_per_d
     for n in cells if isinstance(cells, tuple) else (cells,):
-        validate.integer("cells_per_d", n, minimum=MIN_CELLS_PER_D, error=SettingsError)
+        validate.integer(
+            "cells_per_d", n, minimum=config.MIN_CELLS_PER_D, error=SettingsError
+        )
     if isinstance(cells, tuple) and not cells:
         raise SettingsError("cells_per_d must name at least one resolution")
     domain = getattr(settings, "domain", None)
@@ -580,8 +562,6 @@ def check_flow_fields(settings) -> None:
 
 def user_errors() -> tuple[type[BaseException], ...]:
     """The exceptions that mean bad input, reported as one line."""
-    from jaxflow.wake import CacheError
-
     return (runfolder.RunError, SettingsError, CacheError)
 
 

@@ -36,7 +36,7 @@ import sys
 from agents import runfolder
 from agents.settings import SettingsBase, SettingsError
 from experiments import cli, simulate
-from jaxflow import files, validate
+from jaxflow import config, files, validate
 
 COMMAND = "experiments.convergence"
 RESULT = "convergence.json"
@@ -103,7 +103,7 @@ def build_parser():
     p = cli.make_parser("python -m experiments.convergence", __doc__)
     cli.add_flow_arguments(p, cells="list", cells_default=(16, 24, 32, 48))
     cli.set_help(p, "cells_per_d", "cells per D, a comma list (each >= "
-                 f"{cli.MIN_CELLS_PER_D}; default 16,24,32,48)")
+                 f"{config.MIN_CELLS_PER_D}; default 16,24,32,48)")
     cli.set_help(p, "re", f"Reynolds number U D / nu (default {RE:g})")
     cli.set_help(p, "domain", "domain length x height in D (default 30x20; the "
                  "cylinder a third of the length from the inlet)")

@@ -302,7 +302,7 @@ STATIC_COLUMNS = ("iteration", "eps1", "eps2", "cd", "grad1", "grad2", "wall_s")
 
 
 def _read_static_rows(path) -> list[dict]:
-    from experiments.flow_records import read_metrics
+    from experiments.flowrl.records import read_metrics
 
     rows = [{k: int(v) if k == "iteration" else float(v) for k, v in r.items()}
             for r in read_metrics(path)]
@@ -344,7 +344,7 @@ def run_static(settings: StaticSettings, run_dir, *, reference=None,
 def descend(run: runfolder.Run, settings: StaticSettings, *, finished: bool, sweep,
             progress: bool = True) -> dict:
     """The computing of :func:`run_static` in an opened run folder."""
-    from experiments.flow_records import write_rows
+    from experiments.flowrl.records import write_rows
 
     flow = settings.flow()
     run_dir = run.path
@@ -404,7 +404,7 @@ def _descend(run, settings, flow, stored, n_settle, n_average, n_steps, t_forwar
     import jax
     import jax.numpy as jnp
 
-    from experiments.flow_records import write_rows
+    from experiments.flowrl.records import write_rows
     from jaxflow.control import mean_drag_objective, optimise_static
     from jaxflow.solver import make_rollout
     from jaxflow.wake import developed_wake

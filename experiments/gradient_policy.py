@@ -41,15 +41,14 @@ import numpy as np
 from agents import runfolder
 from agents.settings import SettingsBase, SettingsError, require
 from experiments import cli
-from experiments.flow_records import read_metrics, write_rows
-from experiments.flow_reference import sweep_reference
-from jaxflow import files, paper, validate
+from experiments.flowrl.records import read_metrics, write_rows
+from experiments.flowrl.reference import sweep_reference
+from jaxflow import config, files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 #: Mean drag is measured over t >= t_start + LATE (the main job's criterion), or over
 #: the second half of an episode shorter than 2 LATE.
 LATE = 5.0
-MIN_CELLS_PER_D = cli.MIN_CELLS_PER_D
 #: The run folders' commands, one per subcommand of ``experiments.gradient_control``.
 COMMANDS = {
     what: f"experiments.gradient_control {what}"
@@ -93,8 +92,8 @@ class FlowSettings(SettingsBase):
         from jaxflow.bodies import IMMERSIONS
 
         validate.choice("preset", self.preset, PRESETS, error=SettingsError)
-        validate.integer("cells_per_d", self.cells_per_d, minimum=MIN_CELLS_PER_D,
-                         error=SettingsError)
+        validate.integer("cells_per_d", self.cells_per_d,
+                         minimum=config.MIN_CELLS_PER_D, error=SettingsError)
         if self.re is not None:
             validate.number("re", self.re, low=0, low_open=True, error=SettingsError)
         if self.domain is not None:
@@ -125,7 +124,7 @@ class FlowSettings(SettingsBase):
                 f"{flow.dt:g}): the wake is developed from rest over whole steps")
 
     def flow_changes(self) -> dict:
-        return {"cells_per_d": self.cells_per_d, **cli.flow_options(self)}
+        return {"cells_per_d": self.cells_per_d, **config.option_changes(self)}
 
     @property
     def time_step(self) -> float:

@@ -30,7 +30,7 @@ import time
 from agents import runfolder
 from agents.settings import SettingsBase, SettingsError
 from experiments import cli
-from jaxflow import files, paper, validate
+from jaxflow import config, files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 COMMAND = "experiments.grid_study"
@@ -74,7 +74,7 @@ class GridStudySettings(SettingsBase):
         from jaxflow.config import PRESETS as FLOWS
 
         make = FLOWS[self.preset]
-        changes = {"cells_per_d": n, "mask_width": w, **cli.flow_options(self)}
+        changes = {"cells_per_d": n, "mask_width": w, **config.option_changes(self)}
         try:
             dt = self.dt if self.dt is not None else time_step(make, changes)
             return make(**changes, dt=dt)
@@ -153,7 +153,7 @@ def build_parser():
     p = cli.make_parser("python -m experiments.grid_study", __doc__)
     cli.add_flow_arguments(p, presets=PRESETS, cells="list", cells_default=(24, 32, 48))
     cli.set_help(p, "cells_per_d", "cells per D, a comma list (each >= "
-                 f"{cli.MIN_CELLS_PER_D}; default 24,32,48)")
+                 f"{config.MIN_CELLS_PER_D}; default 24,32,48)")
     cli.set_help(p, "dt", "one time step in D/U for every resolution (default: "
                  "0.0075 x 24 / n, or 0.8 x the stability limit where that is "
                  "above it)")

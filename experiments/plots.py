@@ -7,6 +7,8 @@ import sys
 
 import numpy as np
 
+from jaxflow.operators import vorticity
+
 
 def pyplot():
     """``matplotlib.pyplot`` for figures written to files.
@@ -29,7 +31,6 @@ def plot_vorticity(state, config, path, limit: float = 5.0):
     """Vorticity of ``state`` with the bodies drawn in; saved to ``path``."""
     plt = pyplot()
 
-    from jaxflow.operators import vorticity
 
     w = np.asarray(vorticity(state.u, state.v, config.h))
     x, y = config.grid.nodes()

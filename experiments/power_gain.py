@@ -21,94 +21,37 @@ folder options are the main job's (``experiments.drag_reduction --help``); its
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from experiments import cli, drag_reduction
-from jaxflow import paper
+from agents import runfolder
+from experiments import cli
+from experiments.flowrl import options, report, training
 
 COMMAND = "experiments.power_gain"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from jaxflow.envs.cylinders import FILTERS
-
-    p = cli.make_parser("python -m experiments.power_gain", __doc__)
-    drag_reduction.add_common_arguments(p, explore_std=paper.EXPLORE_STD_POWER)
-    g = p.add_argument_group("power task")
-    g.add_argument(
-        "--cd0",
-        type=float,
-        default=None,
-        help="Cd0 in eta (default: measured, control cylinders at rest)",
-    )
-    g.add_argument(
-        "--c-f",
-        default=None,
-        help="skin-friction coefficient: a number, or 'tank' for 0.0097 "
-        "(default: 0.027 / Re_d^(1/7) at the flow's Re)",
-    )
-    g.add_argument(
-        "--filter",
-        choices=FILTERS,
-        default="none",
-        help="Kalman filter on the observation",
-    )
-    return p
-
-
-def settings_from_args(args):
-    from agents.settings import SettingsError
-    from experiments.flow_settings import Settings
-
-    c_f = args.c_f
-    if c_f == "tank":
-        c_f = paper.skin_friction_coefficient(paper.TANK_RE_SMALL)
-    elif c_f is not None:
-        try:
-            c_f = float(c_f)
-        except ValueError:
-            raise SettingsError(
-                f"--c-f must be a number or 'tank', got {c_f!r}"
-            ) from None
-    settings = Settings(
-        **drag_reduction.common_settings(args),
-        reward="power",
-        filter=args.filter,
-        one_action=True,
-        cd0=args.cd0,
-        c_f=c_f,
-    )
-    drag_reduction.check_before_computing(settings, args)
-    return settings
-
-
-def print_summary(results: dict) -> None:
-    import numpy as np
-
-    print(
-        f"{results['episodes_done']} episodes; Cd0 = {results['cd0']:.4f}; last "
-        f"episode's mean over t >= {results['t_late']:g} per seed: eta "
-        f"{np.round(results['eta_late_mean'][-1], 4).tolist()}, eps2 "
-        f"{np.round(results['eps2_late_mean'][-1], 3).tolist()}"
-    )
-    if results.get("static_eta_max"):
-        m = results["static_eta_max"]
-        print(
-            f"best static eta along eps1 = -eps2: {m['eta']:.4f} at eps2 = "
-            f"{m['eps2']:.3f} (static sweep)"
-        )
-    drag_reduction.print_files(results)
+def build_parser():
+    return options.power_parser(__doc__)
 
 
 def main(argv=None) -> int:
-    return drag_reduction.main(
-        argv,
-        build_settings=settings_from_args,
-        parser=build_parser(),
-        describe=print_summary,
-        command=COMMAND,
-    )
+    """Parse, check everything checkable (exit 2 with one line on bad input), run,
+    print the result."""
+    parser = build_parser()
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            COMMAND,
+            build=options.power_settings,
+            default_dir=lambda a, s: cli.default_run_dir(f"{s.reward}-{s.preset}"),
+            free=options.FREE,
+        )
+        results = training.run_main_job(prep)
+    if runfolder.writes_here():  # several processes: the first one reports
+        report.power_summary(results)
+        report.stopped(results, prep.settings, parser.prog, prep.path)
+    return 0
 
 
 if __name__ == "__main__":

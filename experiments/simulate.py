@@ -33,7 +33,7 @@ import numpy as np
 from agents import runfolder
 from agents.settings import SettingsBase, SettingsError, require
 from experiments import cli
-from jaxflow import paper, validate
+from jaxflow import config, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 FORCES = ("total", "pressure")
@@ -93,7 +93,7 @@ class SimulateSettings(SettingsBase):
             "projections": self.projections,
             "max_rotation": float(np.max(np.abs(self.rates))),
             "dt": self.dt,
-            **cli.flow_options(self),
+            **config.option_changes(self),
         }
         base = cli.build_flow(FLOWS[self.preset], changes)
         if not (self.single or self.x0 is not None):

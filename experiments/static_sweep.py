@@ -39,7 +39,7 @@ import numpy as np
 from agents import runfolder
 from agents.settings import SettingsBase, SettingsError
 from experiments import cli
-from jaxflow import files, paper, validate
+from jaxflow import config, files, paper, validate
 from jaxflow.envs.cylinders import PRESETS
 
 COMMAND = "experiments.static_sweep"
@@ -123,7 +123,7 @@ class SweepSettings(SettingsBase):
             "cells_per_d": self.cells_per_d,
             "max_rotation": self.eps_max,
             "dt": self.dt,
-            **cli.flow_options(self),
+            **config.option_changes(self),
         }
         if self.projections is not None:
             changes["projections"] = self.projections

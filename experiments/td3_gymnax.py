@@ -46,9 +46,12 @@ import time
 
 import numpy as np
 
-from agents import runfolder
+from agents import checkpoint, runfolder
 from agents.settings import SettingsBase, SettingsError, require
+from agents.td3 import TD3Config, TD3Params, seed_keys
+from agents.trainer import TrainConfig, make_trainer, restore_state, train_loop
 from experiments import cli
+from experiments.plots import pyplot
 from jaxflow import files, paper, validate
 
 COMMAND = "experiments.td3_gymnax"
@@ -241,8 +244,6 @@ def make_env(name: str, max_steps: int | None = None):
 def configs(env, env_params, s: dict):
     """``TD3Config`` and ``TD3Params`` of the resolved settings ``s`` (which get
     their dicts, ``td3_config`` and ``td3_params``)."""
-    from agents.td3 import TD3Config, TD3Params
-
     config = TD3Config(
         obs_dim=int(np.prod(env.observation_space(env_params).shape)),
         action_dim=int(np.prod(env.action_space(env_params).shape)),
@@ -305,8 +306,6 @@ def check_memory(config, s: dict) -> None:
 
 def make_gymnax_trainer(env, env_params, config, settings: dict):
     """The generic trainer with the auto-reset adapter, for this protocol."""
-    from agents.trainer import TrainConfig, make_trainer
-
     train_config = TrainConfig(
         horizon=settings["horizon"],
         n_seeds=settings["seeds"],
@@ -384,9 +383,6 @@ def train(run_: runfolder.Run, settings: GymnaxSettings, prepared, *, finished: 
 
     import jax
 
-    from agents import checkpoint
-    from agents.td3 import seed_keys
-    from agents.trainer import restore_state, train_loop
 
     trainer = make_gymnax_trainer(env, env_params, config, s)
     n_ep = s["episodes"]
@@ -494,8 +490,6 @@ def _progress(total: int, start: int, disabled: bool):
 
 def plot_curves(results: dict, path: pathlib.Path) -> pathlib.Path:
     """Deterministic evaluation return per seed and its mean, against episodes."""
-    from experiments.plots import pyplot
-
     plt = pyplot()
 
     s = results["settings"]

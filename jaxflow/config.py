@@ -42,6 +42,10 @@ def _is_number(x) -> bool:
     )
 
 
+#: The coarsest grid the tests and small runs use: a control cylinder (d = D/8) then
+#: spans one cell. Fewer cells per D do not resolve the bodies at all.
+MIN_CELLS_PER_D = 8
+
 #: Largest Courant number ``max speed * dt / h`` the Heun + QUICK step is allowed.
 CFL_LIMIT = 1.0
 
@@ -266,6 +270,20 @@ def steps_per_interval(dt: float, interval: float = ACTION_DT) -> int:
             f"e.g. {interval / k:.6g}"
         )
     return round(steps)
+
+
+def option_changes(source) -> dict:
+    """The ``FlowConfig`` changes of a command's ``re``, ``domain`` (length, height)
+    and ``immersion`` options, read from ``source`` (parsed options or a command's
+    settings); unset ones are left out, so a preset keeps its own."""
+    changes = {}
+    if getattr(source, "re", None) is not None:
+        changes["re"] = source.re
+    if getattr(source, "domain", None) is not None:
+        changes["length"], changes["height"] = source.domain
+    if getattr(source, "immersion", None) is not None:
+        changes["immersion"] = source.immersion
+    return changes
 
 
 def three_cylinders(

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from agents.settings import SettingsError
 from agents.td3 import TD3Config, TD3Params
 from agents.trainer import TrainConfig
-from experiments.flow_settings import Settings
+from experiments.flowrl.settings import Settings
 from jaxflow.config import paper
 from jaxflow.envs.cylinders import CylinderTask, EnvParams
 

@@ -46,6 +46,7 @@ from runhelp import COARSE_TASK, wake_cache
 
 from agents import checkpoint
 from experiments import drag_reduction
+from experiments.flowrl import options
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 JOB = [
@@ -115,7 +116,7 @@ def cache(tmp_path_factory):
 
     with wake_cache(tmp_path_factory.mktemp("wake")) as path:
         args = drag_reduction.build_parser().parse_args(JOB)
-        prepare_wake(drag_reduction.settings_from_args(args).task(), progress=False)
+        prepare_wake(options.drag_settings(args).task(), progress=False)
         yield path
 
 

@@ -21,16 +21,15 @@ from runhelp import COARSE_TASK, wake_cache
 
 from agents import checkpoint
 from agents.settings import SettingsError
-from experiments import (
-    drag_reduction,
-    flow_control,
-    flow_experiment,
-    flow_progress,
-    flow_reference,
-    flow_settings,
-    power_gain,
-)
-from experiments.flow_settings import Settings
+from experiments import drag_reduction, kalman_ablation, power_gain, static_sweep
+from experiments.flowrl import training
+from experiments.flowrl.experiment import Experiment
+from experiments.flowrl.progress import ProgressBar
+from experiments.flowrl.reference import REFERENCE_POINTS, STATIC_SOURCE
+from experiments.flowrl.settings import CHUNK_BUDGET_S, STEP_COST_S, Settings
+from jaxflow import brinkman
+from jaxflow.bodies import BandOverlapWarning
+from jaxflow.wake import developed_wake
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # runhelp.COARSE_TASK: 9 actions per episode, the late window t >= 1.75 its last 3.
@@ -294,7 +293,7 @@ def test_kalman_case_filters_the_observation(cache, tmp_path):
         updates=10,
         hidden=(16, 16),
     )
-    exp = flow_experiment.Experiment(settings, progress=False)
+    exp = Experiment(settings, progress=False)
     assert exp.env_params.kf.q == pytest.approx(0.25)
     assert exp.flow_params.cl_weight == pytest.approx(0.1)
     assert exp.flow_params.obs_noise == pytest.approx(0.5)
@@ -342,8 +341,8 @@ def test_automatic_chunks_keep_calls_short():
     s = Settings(seeds=5)
     chunk = s.auto_chunk(417, 16)
     n_chunks = -(-417 // chunk)
-    per_call = chunk * 16 * 5 * flow_settings.STEP_COST_S[2]
-    assert per_call <= flow_settings.CHUNK_BUDGET_S
+    per_call = chunk * 16 * 5 * STEP_COST_S[2]
+    assert per_call <= CHUNK_BUDGET_S
     assert n_chunks * chunk - 417 < n_chunks
     assert Settings(chunk=1000).auto_chunk(417, 16) == 417
 
@@ -352,8 +351,6 @@ def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys, monkeypat
     """One run folder of the ablation holding a full run folder per case; the two
     reference points measured once for the three; a resume of the finished ablation
     computes nothing."""
-    from experiments import kalman_ablation
-
     monkeypatch.chdir(tmp_path)  # no runs/sweep-paper here
     out = tmp_path / "ablation"
     args = [*SMALL, "--episodes", "2", "--seeds", "2", "--sensor-noise", "1.0"]
@@ -391,9 +388,8 @@ def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys, monkeypat
     def computed(*a, **k):
         raise AssertionError("computed on the resume of a finished ablation")
 
-    from experiments import static_sweep
 
-    monkeypatch.setattr(flow_control, "Experiment", computed)
+    monkeypatch.setattr(training, "Experiment", computed)
     monkeypatch.setattr(static_sweep, "make_batch_runner", computed)
     assert kalman_ablation.main(["--resume", str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
@@ -408,17 +404,13 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
     them, lists every figure, and warns about the overlapping bands once."""
     import warnings
 
-    from experiments import static_sweep
-    from jaxflow import brinkman
-    from jaxflow.bodies import BandOverlapWarning
-    from jaxflow.wake import developed_wake
 
     monkeypatch.chdir(tmp_path)  # no runs/sweep-paper here
     monkeypatch.setattr(brinkman, "_WARNED", set())  # as in a fresh process
     phases = []
-    phase = flow_progress.ProgressBar.phase
+    phase = ProgressBar.phase
     monkeypatch.setattr(
-        flow_progress.ProgressBar,
+        ProgressBar,
         "phase",
         lambda self, p, e: (phases.append((p, e)), phase(self, p, e)),
     )
@@ -439,7 +431,7 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["warnings"] == [note]
     ref = summary["reference"]
-    assert ref["source"] == flow_reference.STATIC_SOURCE
+    assert ref["source"] == STATIC_SOURCE
     assert np.isfinite(ref["cd0"]) and np.isfinite(ref["cd_star"])
     assert ref["eps_star"] == [-5.0, 5.0]
     assert len(ref["first_episode_reaching_95"]) == 1
@@ -467,10 +459,10 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
     assert phases == [("acting", 1), ("updates", 1), ("acting", 2), ("updates", 2)]
 
     # A resume finds the two points in the run folder and does not measure again.
-    stored = (run_dir / flow_reference.REFERENCE_POINTS).read_text()
+    stored = (run_dir / REFERENCE_POINTS).read_text()
     assert drag_reduction.main(["--resume", str(run_dir), "--no-progress"]) == 0
     assert "no static sweep" not in capsys.readouterr().out
-    assert (run_dir / flow_reference.REFERENCE_POINTS).read_text() == stored
+    assert (run_dir / REFERENCE_POINTS).read_text() == stored
     again = json.loads((run_dir / "summary.json").read_text())["reference"]
     assert (again["cd0"], again["cd_star"]) == (ref["cd0"], ref["cd_star"])
 
@@ -482,7 +474,7 @@ def test_progress_bar_counts_actions_and_names_the_phase():
         task=SimpleNamespace(n_actions=9),
         train_config=SimpleNamespace(steps_per_call=4),
     )
-    bar = flow_progress.ProgressBar(Settings(episodes=3), exp, 0, enabled=True)
+    bar = ProgressBar(Settings(episodes=3), exp, 0, enabled=True)
     assert bar.total == bar.bar.total == 3 * 9
     assert bar.post["phase"] == "compiling"
     bar.phase("acting", 1)
@@ -498,7 +490,7 @@ def test_progress_bar_counts_actions_and_names_the_phase():
     assert bar.post["phase"] == "acting"
     bar.close()
     with_eval = Settings(episodes=3, eval_every=2)  # evaluations after 2 and 3
-    resumed = flow_progress.ProgressBar(with_eval, exp, 2, enabled=True)
+    resumed = ProgressBar(with_eval, exp, 2, enabled=True)
     assert resumed.total == (3 + 2) * 9 and resumed.bar.n == (2 + 1) * 9
     resumed.phase("evaluation", 3)
     assert resumed.post["phase"].startswith("evaluation")

@@ -1,5 +1,5 @@
 """The run protocol of the learning commands (``experiments.drag_reduction``,
-``power_gain``, ``kalman_ablation``) and of ``flow_control.run`` (issue 16): bad
+``power_gain``, ``kalman_ablation``) and of ``training.run`` (issue 16): bad
 inputs are one line and exit status 2 before anything is computed, and a resume
 continues, refuses or rewrites as the protocol says. Tiny grids: 8 cells per D, a
 wake developed to t = 1, episodes of 1 D/U (9 actions)."""
@@ -12,16 +12,16 @@ import pytest
 from flax import serialization
 from runhelp import COARSE_TASK, forbid, wake_cache
 
+import agents.trainer
+import jaxflow.envs.cylinders
+import jaxflow.wake
 from agents import checkpoint, runfolder
 from agents.settings import SettingsError
-from experiments import (
-    drag_reduction,
-    flow_control,
-    flow_records,
-    kalman_ablation,
-    power_gain,
-)
-from experiments.flow_settings import Settings
+from experiments import drag_reduction, kalman_ablation, power_gain, static_sweep
+from experiments.flowrl import options, training
+from experiments.flowrl.experiment import Experiment
+from experiments.flowrl.records import EVAL_METRICS, read_metrics
+from experiments.flowrl.settings import Settings
 
 SMALL = [
     *COARSE_TASK,
@@ -68,15 +68,10 @@ def here(tmp_path, monkeypatch):
 @pytest.fixture
 def no_compute(monkeypatch):
     """Any flow, trainer or static-point computation fails the test."""
-    import agents.trainer
-    import jaxflow.envs.cylinders
-    import jaxflow.wake
-    from experiments import static_sweep
-
     forbid(
         monkeypatch,
         [
-            (flow_control, "Experiment"),
+            (training, "Experiment"),
             (agents.trainer, "make_trainer"),
             (jaxflow.wake, "developed_wake"),
             (jaxflow.envs.cylinders, "make_cylinder_env"),
@@ -171,7 +166,7 @@ def test_a_bad_reference_summary_is_named_before_training(tmp_path, capsys, no_c
     )
     assert not (tmp_path / "r").exists()
     with pytest.raises(SettingsError, match="lacks 'best.cd'"):
-        flow_control.run(TINY, tmp_path / "api", reference={"cd0": 1.0})
+        training.run(TINY, tmp_path / "api", reference={"cd0": 1.0})
     assert not (tmp_path / "api").exists()
 
 
@@ -264,7 +259,7 @@ def test_a_folder_of_another_command_is_refused_naming_both(
 
 def test_the_time_step_follows_the_resolution():
     parser = drag_reduction.build_parser()
-    s = drag_reduction.settings_from_args(parser.parse_args(["--cells-per-d", "32"]))
+    s = options.drag_settings(parser.parse_args(["--cells-per-d", "32"]))
     assert s.time_step == pytest.approx(0.12 / 26)
     assert s.task().steps_per_action == 26 and s.task().n_actions == 417
     assert Settings().time_step == 0.0075 and Settings().task().steps_per_action == 16
@@ -296,12 +291,12 @@ def test_run_refuses_wrong_arguments_in_one_line(tmp_path):
         (("paper", tmp_path / "r"), "run(): settings must be a Settings, got str"),
     ]:
         with pytest.raises(SettingsError) as err:
-            flow_control.run(*args)
+            training.run(*args)
         assert message in str(err.value) and "\n" not in str(err.value)
     with pytest.raises(SettingsError, match="stop_after must be >= 1"):
-        flow_control.run(TINY, tmp_path / "r", stop_after=0)
+        training.run(TINY, tmp_path / "r", stop_after=0)
     with pytest.raises(SettingsError, match="resume must be True or False"):
-        flow_control.run(TINY, tmp_path / "r", resume="yes")
+        training.run(TINY, tmp_path / "r", resume="yes")
     assert not (tmp_path / "r").exists()
 
 
@@ -310,12 +305,12 @@ def test_run_refuses_wrong_arguments_in_one_line(tmp_path):
 
 @pytest.fixture(scope="module")
 def stopped(cache, tmp_path_factory):
-    """A run made through ``flow_control.run`` with a plain path, stopped after
+    """A run made through ``training.run`` with a plain path, stopped after
     episode 1 of 2 (the manifest says running, 1 episode done)."""
     base = tmp_path_factory.mktemp("stopped")
     sweep = fake_sweep(base / "sweep")
     run_dir = base / "run"
-    results = flow_control.run(
+    results = training.run(
         TINY, run_dir, reference=sweep, progress=False, stop_after=1
     )
     assert results["episodes_done"] == 1
@@ -352,7 +347,7 @@ def test_a_deleted_checkpoint_is_named_not_retrained(copy, capsys, no_compute):
     )
     assert str(copy / checkpoint.FILENAME) in line and "is missing" in line
     with pytest.raises(runfolder.RunError, match="checkpoint.msgpack is missing"):
-        flow_control.run(TINY, copy, resume=True)
+        training.run(TINY, copy, resume=True)
 
 
 def test_a_truncated_checkpoint_is_named(copy, capsys, no_compute):
@@ -398,7 +393,7 @@ def test_a_typed_option_that_differs_is_refused_even_at_its_default(
         capsys,
     )
     with pytest.raises(SettingsError, match="setting 'updates' is 5 in the run"):
-        flow_control.run(TINY.replace(updates=6), copy, resume=True)
+        training.run(TINY.replace(updates=6), copy, resume=True)
 
 
 def test_resume_continues_an_old_checkpoint_and_a_finished_run_computes_nothing(
@@ -410,11 +405,11 @@ def test_resume_continues_an_old_checkpoint_and_a_finished_run_computes_nothing(
     summary and figures without computing."""
     path = copy / checkpoint.FILENAME
     raw = serialization.msgpack_restore(path.read_bytes())
-    for k in flow_records.EVAL_METRICS:
+    for k in EVAL_METRICS:
         raw["history"].pop(k)
     path.write_bytes(serialization.msgpack_serialize(raw))
     assert drag_reduction.main(["--resume", str(copy), "--no-progress"]) == 0
-    rows = flow_records.read_metrics(copy / "metrics.csv")
+    rows = read_metrics(copy / "metrics.csv")
     assert [(r["episode"], r["seed"]) for r in rows] == [(1, 0), (2, 0)]
     assert np.isnan(rows[0]["eval_cd_late_mean"]) and np.isfinite(
         rows[0]["eval_return"]
@@ -433,7 +428,7 @@ def test_resume_continues_an_old_checkpoint_and_a_finished_run_computes_nothing(
     def computed(*a, **k):
         raise AssertionError("computed on the resume of a finished run")
 
-    monkeypatch.setattr(flow_control, "Experiment", computed)
+    monkeypatch.setattr(training, "Experiment", computed)
     before = (copy / checkpoint.FILENAME).read_bytes()
     assert drag_reduction.main(["--resume", str(copy), "--no-progress"]) == 0
     out = capsys.readouterr().out
@@ -443,19 +438,19 @@ def test_resume_continues_an_old_checkpoint_and_a_finished_run_computes_nothing(
         == (summary["eval_cd_late_mean"])
     )
     assert (copy / checkpoint.FILENAME).read_bytes() == before
-    results = flow_control.run(TINY, copy, resume=True, progress=False)
+    results = training.run(TINY, copy, resume=True, progress=False)
     assert results["episodes_done"] == 2
     with pytest.raises(runfolder.RunError, match="use --resume"):
-        flow_control.run(TINY, copy)  # a new run into a full folder
+        training.run(TINY, copy)  # a new run into a full folder
 
 
 def test_a_failed_run_records_its_error(cache, tmp_path, monkeypatch):
     def broken(*a, **k):
         raise RuntimeError("the solver broke\nsecond line")
 
-    monkeypatch.setattr(flow_control, "Experiment", broken)
+    monkeypatch.setattr(training, "Experiment", broken)
     with pytest.raises(RuntimeError):
-        flow_control.run(TINY, tmp_path / "r", reference=False)
+        training.run(TINY, tmp_path / "r", reference=False)
     state = json.loads((tmp_path / "r" / runfolder.MANIFEST).read_text())["state"]
     assert state["status"] == "failed"
     assert state["error"] == "RuntimeError: the solver broke"
@@ -468,7 +463,7 @@ def test_an_ablation_case_folder_deleted_is_named(tmp_path, capsys, no_compute):
     run = runfolder.create(
         tmp_path / "a",
         kalman_ablation.COMMAND,
-        settings=kalman_ablation.settings_from_args(args),
+        settings=options.ablation_settings(args),
         options=vars(args),
         total=3,
         unit="cases",
@@ -488,9 +483,6 @@ def test_filter_start_needs_the_filter_and_reaches_the_filter(capsys, cache):
     and its first observation is the raw first measurement (no lag from x0 = 0)."""
     import jax
 
-    from experiments import drag_reduction
-    from experiments.flow_experiment import Experiment
-    from experiments.flow_settings import Settings
 
     with pytest.raises(SystemExit) as stop:
         drag_reduction.main(["--filter-start", "first-observation", "--no-progress"])

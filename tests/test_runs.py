@@ -147,12 +147,14 @@ class RunFolders(RuleBasedStateMachine):
             assert "\n" not in message
             if m is not None and m["manifest"] == "ok" and m["command"] != command:
                 assert m["command"] in message and command in message
-            elif (
-                m is not None and m["manifest"] == "ok" and change in ("episodes", "lr")
+            elif m is not None and m["manifest"] == "ok" and (
+                m["done"] > 0 and m["checkpoint"] != "ok"
             ):
-                assert f"--{change}" in message
-            elif m is not None and m["manifest"] == "ok":
+                # the folder is opened (its needed files checked) before the typed
+                # options are compared with the stored ones
                 assert CHECKPOINT in message
+            elif m is not None and m["manifest"] == "ok":
+                assert f"--{change}" in message
             assert snapshot(path) == before
             return
         prep = cli.prepare(toy_parser(), argv, command, build=build)

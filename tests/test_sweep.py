@@ -166,7 +166,7 @@ def test_same_flow_tolerates_fields_added_at_their_defaults():
 def test_the_sweep_is_the_reference_of_the_same_flow(tmp_path, cache):
     """``flow_reference.sweep_reference`` reads the folder: its manifest's ``flow`` and
     the summary."""
-    from experiments.flow_reference import sweep_reference
+    from experiments.flowrl.reference import sweep_reference
 
     folder = tmp_path / "s"
     summary = static_sweep.main(ARGS + ["--run-dir", str(folder), "--n", "1"])

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import servers
 
-from experiments.flow_records import read_metrics
+from experiments.flowrl.records import read_metrics
 from jaxflow.tank import calibration as tcal
 
 SHORT_TOW = ["--tow-s", "3", "--still-s", "0.5"]  # 25 live steps

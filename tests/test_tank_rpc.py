@@ -28,8 +28,8 @@ import pytest
 import servers
 
 from agents import runfolder
-from experiments import tank_control
 from experiments import tank_drag_reduction as tdr
+from experiments.tank import control
 from jaxflow.tank import emulator as te
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank.__main__ import main as tank_main
@@ -144,7 +144,7 @@ def test_a_run_refused_mid_way_keeps_both_tokens_out_of_its_folder(
     file_b.write_text(token_b + "\n")
     tanks = [servers.emulator(*TINY_TOW, "--token-file", str(file_a)).ready()]
     url = tanks[0].url
-    connect = tank_control.connect
+    connect = control.connect
 
     def restarted_after_connect(*args, **kwargs):
         # tank.info passed with token A; the tank comes back under token B.
@@ -157,7 +157,7 @@ def test_a_run_refused_mid_way_keeps_both_tokens_out_of_its_folder(
         )
         return env
 
-    monkeypatch.setattr(tank_control, "connect", restarted_after_connect)
+    monkeypatch.setattr(control, "connect", restarted_after_connect)
     run = tmp_path / "run"
     try:
         # --task power: the first tow (Cd0's still tow) comes before any compile.
@@ -555,7 +555,7 @@ def test_both_token_options_are_refused_before_the_tank(tmp_path, monkeypatch, c
     def contacted(*args, **kwargs):
         raise AssertionError("the tank was contacted")
 
-    monkeypatch.setattr(tank_control, "connect", contacted)
+    monkeypatch.setattr(control, "connect", contacted)
     (tmp_path / "t").write_text("secret-in-file")
     with pytest.raises(SystemExit) as info:
         tdr.main(

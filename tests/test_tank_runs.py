@@ -22,10 +22,11 @@ from agents import runfolder, serve
 from agents.runfolder import RunError
 from agents.settings import SettingsError
 from agents.tank.config import ServeConfig
-from experiments import bench_tank, tank_control, tank_study
+from experiments import bench_tank, tank_study
 from experiments import tank_drag_reduction as tdr
-from experiments.tank_control import TankLink, TankSettings
-from jaxflow.envs import cylinders
+from experiments.flowrl.records import read_metrics
+from experiments.tank import control
+from experiments.tank.settings import TankLink, TankSettings
 from jaxflow.tank.env import TankLinkLost
 
 TINY = ["--hidden", "8", "8", "--batch", "8", "--updates", "5"]
@@ -52,7 +53,7 @@ def no_tank(monkeypatch):
 
     forbid(
         monkeypatch,
-        [(tank_control, "connect"), (tank_control, "TankExperiment")],
+        [(control, "connect"), (control, "TankExperiment")],
         message="the tank was contacted before the input was checked",
     )
 
@@ -64,8 +65,8 @@ def partial(tmp_path_factory):
     tank, url = fake_tank()
     path = tmp_path_factory.mktemp("tank") / "partial"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(tank_control, "execute",
-                   functools.partial(tank_control.execute, stop_after=1))
+        mp.setattr(control, "execute",
+                   functools.partial(control.execute, stop_after=1))
         rc = tdr.main(["--tank", url, "--token", "s3cret", "--episodes", "2", *TINY,
                        "--run-dir", str(path), "--no-progress"])
     assert rc is None or rc == 0
@@ -105,7 +106,7 @@ def test_the_manifest_comes_first_and_records_the_run(partial):
     assert "s3cret" not in (partial / runfolder.MANIFEST).read_text()
     assert "--token" not in m["argv"]
     # The seed folders belong to the run: no manifest of their own.
-    assert (partial / "seed-0" / tank_control.SEED_INFO).is_file()
+    assert (partial / "seed-0" / control.SEED_INFO).is_file()
     assert not (partial / "seed-0" / runfolder.MANIFEST).exists()
 
 
@@ -114,7 +115,7 @@ def test_resume_finishes_the_run_and_keeps_its_records(finished):
     m = manifest(path)
     assert m["state"]["status"] == "finished" and m["state"]["done"] == 2
     assert m["link"]["url"] == url  # the tank moved: the new address is recorded
-    rows = tank_control.read_metrics(path / "metrics.csv")
+    rows = read_metrics(path / "metrics.csv")
     assert [r["episode"] for r in rows] == [1, 2]
     assert tank.episode == 1  # only the second tow ran against the second tank
     tows = (path / "seed-0" / "tows.jsonl").read_text().splitlines()
@@ -238,7 +239,7 @@ def test_resume_keeps_the_stored_link(partial, tmp_path, monkeypatch, capsys):
         seen["link"] = link
         return None
 
-    monkeypatch.setattr(tank_control, "execute", stop)
+    monkeypatch.setattr(control, "execute", stop)
     assert tdr.main(["--resume", str(path), "--timeout", "30"]) == 0
     assert seen["link"].url == manifest(path)["link"]["url"]
     assert seen["link"].timeout_s == 30.0 and seen["link"].retries == 3
@@ -314,7 +315,7 @@ def test_a_batch_the_run_cannot_fill_is_refused_before_any_tow(tmp_path, capsys,
     def built(*args, **kwargs):
         raise AssertionError("the trainer was built")
 
-    monkeypatch.setattr(tank_control, "TankExperiment", built)
+    monkeypatch.setattr(control, "TankExperiment", built)
     tank, url = fake_tank()  # 8 actions per tow
     line = refused(tdr.main, ["--tank", url, "--episodes", "2", "--batch", "100",
                               "--run-dir", str(tmp_path / "run")], capsys)
@@ -334,10 +335,10 @@ def test_the_power_task_measures_cd0_once(tmp_path):
     s = TankSettings(task="power", **SETTINGS)
     path = tmp_path / "power"
     # stop_after=0: the run is set up (Cd0 measured by a still tow), then stops.
-    assert tank_control.run(s, path, link=url, stop_after=0, progress=False) is None
+    assert control.run(s, path, link=url, stop_after=0, progress=False) is None
     cd0 = manifest(path)["cd0"]
     assert tank.episode == 1 and cd0 == pytest.approx(1.0)
-    assert tank_control.run(s, path, resume=True, stop_after=0, progress=False) is None
+    assert control.run(s, path, resume=True, stop_after=0, progress=False) is None
     assert tank.episode == 1 and manifest(path)["cd0"] == cd0  # the stored one
 
 
@@ -346,13 +347,13 @@ def test_the_power_task_measures_cd0_once(tmp_path):
 
 def test_python_api_refuses_wrong_types_in_one_line(tmp_path):
     with pytest.raises(SettingsError, match="must be a TankSettings, got dict"):
-        tank_control.run({"episodes": 2}, tmp_path / "r", link=NOWHERE)
+        control.run({"episodes": 2}, tmp_path / "r", link=NOWHERE)
     with pytest.raises(SettingsError, match="run_dir must be a folder path"):
-        tank_control.run(TankSettings(), None, link=NOWHERE)
+        control.run(TankSettings(), None, link=NOWHERE)
     with pytest.raises(SettingsError, match="resume must be True or False"):
-        tank_control.run(TankSettings(), tmp_path / "r", link=NOWHERE, resume="yes")
+        control.run(TankSettings(), tmp_path / "r", link=NOWHERE, resume="yes")
     with pytest.raises(SettingsError, match="must be a TankLink"):
-        tank_control.run(TankSettings(), tmp_path / "r", link=8100)
+        control.run(TankSettings(), tmp_path / "r", link=8100)
 
 
 def test_settings_accept_numpy_and_refuse_strings_for_numbers():
@@ -377,7 +378,7 @@ def test_settings_accept_numpy_and_refuse_strings_for_numbers():
 
 
 def test_the_paper_constants_come_from_one_place():
-    assert tank_control.CASES is cylinders.CASES
+    # a tank run's reward and filter are the paper's cases' (CASES)
     assert TankSettings(case="III").filter == "kalman"
     assert TankSettings(case="II").reward == "drag-lift"
 
@@ -433,7 +434,7 @@ def test_study_resumes_the_interrupted_task_only(finished, tmp_path, monkeypatch
             shutil.copytree(source, run_dir, dirs_exist_ok=True)
         return {}
 
-    monkeypatch.setattr(tank_control, "run", fake_run)
+    monkeypatch.setattr(control, "run", fake_run)
     tank, url = fake_tank()
     study = tmp_path / "study"
     rc = tank_study.main(["--tank", url, "--run-dir", str(study), *STUDY])

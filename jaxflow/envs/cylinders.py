@@ -32,7 +32,8 @@ import numpy as np
 
 from jaxflow import config, paper
 from jaxflow.config import FlowConfig
-from jaxflow.solver import FlowState, make_step
+from jaxflow.solver import FlowState, SolverBlowUp, make_step
+from jaxflow.wake import HISTORY, developed_wake
 
 
 @dataclasses.dataclass(frozen=True)
@@ -260,8 +261,6 @@ class CylinderEnv:
     def failure_error(self, *, seed, episode, step, t):
         """The trainer's error for a step that blew up (``info["failed"]``): a
         :class:`jaxflow.solver.SolverBlowUp` naming where, and what to change."""
-        from jaxflow.solver import SolverBlowUp
-
         where = f" at t = {t:.4f} D/U" if t is not None else ""
         return SolverBlowUp(
             f"the flow solution blew up in seed {seed}, episode {episode}, step "
@@ -347,8 +346,6 @@ def prepare_wake(task: CylinderTask, *, progress: bool = True, directory=None):
     first observation is the mean of the last ``steps_per_action`` steps before
     ``t_start``.
     """
-    from jaxflow.wake import HISTORY, developed_wake
-
     if task.steps_per_action > HISTORY:
         raise ValueError(
             f"steps_per_action must be <= {HISTORY} to use the cached wake"
@@ -400,16 +397,12 @@ def uncontrolled_mean_cd(env: CylinderEnv, duration: float = 10.0) -> float:
 
     fx = np.asarray(run(env.wake))
     if not np.isfinite(fx).all():
-        from jaxflow.solver import SolverBlowUp
-
         raise SolverBlowUp("the uncontrolled flow blew up while measuring Cd0")
     return float(2.0 * fx.mean())
 
 
 def check_info(info) -> None:
     """Host-side: raise if any environment in ``info`` blew up (an error, not a NaN)."""
-    from jaxflow.solver import SolverBlowUp
-
     blew = np.asarray(info["blew_up"])
     if blew.any():
         t = np.asarray(info["t"])

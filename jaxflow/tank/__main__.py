@@ -14,9 +14,9 @@ import os
 import signal
 import sys
 
-from jaxflow import files, paper
+from jaxflow import config, files, paper
 from jaxflow.tank import rpc
-from jaxflow.tank.cfd import CFD_PRESETS, MIN_CELLS_PER_D, CfdBackend
+from jaxflow.tank.cfd import CFD_PRESETS, CfdBackend
 from jaxflow.tank.emulator import TankEmulator
 from jaxflow.tank.lab import AgentError, drive_agent
 from jaxflow.tank.protocol import TankFacts, load_calibration
@@ -43,7 +43,7 @@ class _HelpFormatter(
         return super()._get_help_string(action)
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m jaxflow.tank",
         description=(
@@ -140,7 +140,7 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=paper.CELLS_PER_D,
         metavar="N",
-        help=f"grid resolution of the cfd backend (>= {MIN_CELLS_PER_D})",
+        help=f"grid resolution of the cfd backend (>= {config.MIN_CELLS_PER_D})",
     )
     p.add_argument(
         "--log",
@@ -245,10 +245,11 @@ def _check_options(args, p) -> None:
         p.error(f"--sensor-noise must be a finite number >= 0, got {args.sensor_noise}")
     if not 0 <= args.port <= 65535:
         p.error(f"--port must be in 0..65535, got {args.port}")
-    if args.cells_per_d < MIN_CELLS_PER_D:
+    if args.cells_per_d < config.MIN_CELLS_PER_D:
         p.error(
-            f"--cells-per-d {args.cells_per_d}: fewer than {MIN_CELLS_PER_D} cells "
-            "per D do not resolve the control cylinders (d = D/8)"
+            f"--cells-per-d {args.cells_per_d}: fewer than "
+            f"{config.MIN_CELLS_PER_D} cells per D do not resolve the control "
+            "cylinders (d = D/8)"
         )
     if args.drive_agent is None:
         given = [n for n in DRIVE_ONLY if getattr(args, n) is not None]
@@ -392,7 +393,7 @@ def _main_drive(args, p) -> int:
 
 
 def main(argv=None) -> int:
-    p = _parser()
+    p = build_parser()
     args = p.parse_args(argv)
     _check_options(args, p)
     if args.drive_agent is not None:

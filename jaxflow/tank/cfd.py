@@ -12,12 +12,11 @@ import math
 import numpy as np
 
 from jaxflow import paper
+from jaxflow.config import PRESETS
+from jaxflow.envs.cylinders import CylinderTask, make_cylinder_env
 from jaxflow.tank.protocol import TankFacts
 from jaxflow.tank.surrogate import DEFAULT_NOISE_STD
 
-#: The coarsest grid of the cfd backend: a control cylinder (d = D/8) spans one cell
-#: (the experiments' ``--cells-per-d`` floor).
-MIN_CELLS_PER_D = 8
 #: The cfd backend's presets: ``jaxflow.envs.cylinders.PRESETS``, written here so
 #: that the surrogate path never imports JAX (a test holds them equal).
 CFD_PRESETS = ("paper", "published_code")
@@ -45,8 +44,6 @@ class CfdBackend:
         import jax
         import jax.numpy as jnp
 
-        from jaxflow.config import PRESETS
-        from jaxflow.envs.cylinders import CylinderTask, make_cylinder_env
 
         if preset not in CFD_PRESETS:
             raise ValueError(f"preset must be one of {CFD_PRESETS}, got {preset!r}")

@@ -24,14 +24,15 @@ host loop, and writes the run folder (``agents.runfolder``, the one run protocol
 This module holds the run (the folder, the resume, the training loop, the summary of
 a finished run); the concepts it runs live beside it:
 
-* ``experiments.flow_settings``: :class:`Settings` and what a manifest records of them;
-* ``experiments.flow_experiment``: :class:`Experiment`, the environment, agent and
+* ``experiments.flowrl.settings``: :class:`Settings` and what a manifest records of
+  them;
+* ``experiments.flowrl.experiment``: :class:`Experiment`, the environment, agent and
   trainer the settings describe;
-* ``experiments.flow_records``: the per-episode metrics, ``metrics.csv``, the traces
+* ``experiments.flowrl.records``: the per-episode metrics, ``metrics.csv``, the traces
   and :func:`summarise`;
-* ``experiments.flow_reference``: the static reference (the sweep's, or two static
+* ``experiments.flowrl.reference``: the static reference (the sweep's, or two static
   runs);
-* ``experiments.flow_progress``: the progress bar.
+* ``experiments.flowrl.progress``: the progress bar.
 """
 
 from __future__ import annotations
@@ -44,14 +45,17 @@ import time
 
 import numpy as np
 
-from agents import runfolder
+from agents import checkpoint, runfolder
 from agents.settings import SettingsError, require
-from experiments.flow_experiment import (
+from agents.trainer import host_tree, restore_state, train_loop
+from experiments import cli
+from experiments.flowrl import figures, options
+from experiments.flowrl.experiment import (
     Experiment,
     action_times,
 )
-from experiments.flow_progress import ProgressBar
-from experiments.flow_records import (
+from experiments.flowrl.progress import ProgressBar
+from experiments.flowrl.records import (
     episode_stats,
     evaluation_stats,
     history_template,
@@ -60,17 +64,24 @@ from experiments.flow_records import (
     write_metrics,
     write_trace,
 )
-from experiments.flow_reference import (
+from experiments.flowrl.reference import (
+    REFERENCE_POINTS,
+    find_reference,
     resolve_reference,
     static_points,
     static_reference,
 )
-from experiments.flow_settings import (
+from experiments.flowrl.settings import (
+    DRAG_COMMAND,
     Settings,
     manifest_extra,
     options_of,
 )
+from experiments.plots import plot_vorticity
 from jaxflow import files, validate
+from jaxflow.bodies import band_overlap_note
+from jaxflow.envs.cylinders import EnvParams
+from jaxflow.wake import check_cache_dir
 
 #: Snapshots of the flow at the end of these episodes (Fan et al., Fig. 5b).
 SNAPSHOT_EPISODES = (1, 3, 10, 40)
@@ -103,8 +114,6 @@ def check_stored(run: runfolder.Run, settings: Settings) -> dict | None:
     the raw checkpoint, or None when no episode was done (a run killed before its
     first checkpoint starts from the beginning). Every problem is one
     ``runfolder.RunError`` line naming the file."""
-    from agents import checkpoint
-
     if run.done == 0 and not run.file(checkpoint.FILENAME).is_file():
         return None
     raw = run.require(checkpoint.FILENAME, reader=_read_checkpoint)
@@ -183,7 +192,6 @@ def run(
     """
     import jax
 
-    from jaxflow.wake import check_cache_dir
 
     settings = require(settings, Settings, "run(): settings")
     if stop_after is not None:
@@ -237,16 +245,12 @@ def run(
 
 
 def _notes(flow) -> list[str]:
-    from jaxflow.bodies import band_overlap_note
-
     return [n for n in [band_overlap_note(flow.bodies, flow.width, flow.h)] if n]
 
 
 def _train(settings, run, raw, ref, reference, progress, stop_after, cache) -> dict:
     import jax
 
-    from agents import checkpoint
-    from agents.trainer import host_tree, train_loop
 
     first = jax.process_index() == 0
     exp = Experiment(settings, progress=progress, cache=cache)
@@ -293,8 +297,6 @@ def _train(settings, run, raw, ref, reference, progress, stop_after, cache) -> d
             )
             write_metrics(run.path / "metrics.csv", h, result.episode)
             if snapshot is not None:
-                from experiments.plots import plot_vorticity
-
                 plot_vorticity(
                     snapshot,
                     exp.task.flow,
@@ -340,8 +342,6 @@ def _stored_history(raw: dict, settings: Settings) -> dict:
 def _report(settings, run, raw, ref, reference, progress, cache) -> dict:
     """A finished run resumed: its summary and figures rewritten from the stored
     results (the checkpoint's history, the manifest's Cd0 and parameters)."""
-    from jaxflow.envs.cylinders import EnvParams
-
     done = int(np.asarray(raw["episode"]))
     print(
         f"{run.path}: the run is finished ({done} of {settings.episodes} episodes); "
@@ -380,10 +380,9 @@ def _results(settings, run, state, ref, wall, record, times, notes) -> dict:
     if jax.process_index() != 0:
         return results
     files.atomic_write(run.path / "summary.json", json.dumps(results, indent=2))
-    from experiments import flow_control_plots as figs
 
     results["figures"] = [
-        str(p) for p in figs.all_figures(run.path, settings, times, ref, record.cd0)
+        str(p) for p in figures.all_figures(run.path, settings, times, ref, record.cd0)
     ]
     files.atomic_write(run.path / "summary.json", json.dumps(results, indent=2))
     return results
@@ -393,9 +392,6 @@ def _restore(run: runfolder.Run, raw: dict, template: dict) -> dict:
     """The checkpointed state; metrics columns added since the run was written (the
     evaluation's late window, say) are filled with NaN for its finished episodes (their
     other records are untouched)."""
-    from agents import checkpoint
-    from agents.trainer import restore_state
-
     saved = set(raw.get("history", {}))
     missing = {k: v for k, v in template["history"].items() if k not in saved}
     template = dict(
@@ -411,3 +407,180 @@ def _restore(run: runfolder.Run, raw: dict, template: dict) -> dict:
         ) from None
     state["history"].update(missing)
     return state
+
+
+def run_main_job(prep: cli.Prepared) -> dict:
+    """A prepared main-job or power-task folder run to its end (or ``stop_after``):
+    on ``--resume`` the stored checkpoint checked first, then the manifest written,
+    the run, and its results as ``--json``."""
+    args, settings = prep.args, prep.settings
+    check_cache_dir()
+    if prep.resumed:
+        check_stored(prep.run, settings)
+    folder = prep.start(
+        total=settings.episodes, unit="episodes", extra=manifest_extra(settings)
+    )
+    results = run(
+        settings,
+        folder,
+        progress=not args.no_progress,
+        reference=args.reference,
+        stop_after=args.stop_after,
+    )
+    runfolder.write_output_json(args.json, results)
+    return results
+
+
+# -- the Kalman ablation (Fan et al. §3.2.1): the three cases, one folder each -------
+
+ABLATION_LABELS = {
+    "I": "case I: drag-lift reward, Kalman filter",
+    "II": "case II: drag-lift reward, no filter",
+    "III": "case III: drag reward, Kalman filter",
+}
+
+
+def run_ablation(prep: cli.Prepared) -> dict | None:
+    """Cases I, II and III in the prepared folder, each a full run in its own
+    sub-folder (resumed where one was begun), then the table (``ablation.json``) and
+    the figure (``ablation.png``). Returns the table's results, or None when a case
+    stopped early (``stop_after``; the line to continue is printed) or in a process
+    other than the first of several."""
+    args = prep.args
+    cases = options.cases_of(prep.settings)
+    check_cache_dir()
+    subs = {c: prep.path / options.case_folder(c) for c in options.CASE_ORDER}
+    if prep.resumed:  # each case's own folder, checked before computing
+        for c, sub_dir in subs.items():
+            if (sub_dir / runfolder.MANIFEST).is_file():
+                sub = runfolder.open_resume(sub_dir, DRAG_COMMAND)
+                runfolder.check_settings_match(sub, cases[c].to_dict())
+                check_stored(sub, cases[c])
+    # known before any process writes (a case folder another process has just
+    # begun must not read as one to resume)
+    resumes = {c: (d / runfolder.MANIFEST).is_file() for c, d in subs.items()}
+    progress = not args.no_progress
+    folder = prep.start(
+        total=len(options.CASE_ORDER),
+        unit="cases",
+        extra={
+            **manifest_extra(cases["I"]),
+            "cases": {c: options.case_folder(c) for c in options.CASE_ORDER},
+        },
+    )
+    with folder:
+        ref = _ablation_reference(prep, cases["I"], progress)
+        needed = [n for n in [REFERENCE_POINTS] if folder.file(n).is_file()]
+        for k, case in enumerate(options.CASE_ORDER):
+            resume = resumes[case]
+            print(
+                f"case {case}: {'resuming' if resume else 'starting'} {subs[case]}",
+                flush=True,
+            )
+            done = run(
+                cases[case],
+                subs[case],
+                resume=resume,
+                progress=progress,
+                reference=ref if ref is not None else False,
+                stop_after=args.stop_after,
+            )["episodes_done"]
+            if done < cases[case].episodes:  # stopped early (stop_after)
+                print(
+                    f"stopped in case {case}; continue with: "
+                    f"python -m {prep.command} --resume {prep.path}"
+                )
+                return None
+            needed.append(f"{options.case_folder(case)}/{runfolder.MANIFEST}")
+            needed.append(f"{options.case_folder(case)}/metrics.csv")
+            folder.progress(k + 1, files=needed)
+        result = _ablation_report(folder, cases, ref)
+        folder.finish()
+    runfolder.write_output_json(args.json, result)
+    return result
+
+
+def ablation_table(out, target: float | None) -> list[dict]:
+    """Per case: mean +- std over seeds of Cd in the first and last episodes, and the
+    first episode whose Cd reaches ``target`` per seed."""
+    rows = []
+    for case in options.CASE_ORDER:
+        metrics = read_metrics(out / options.case_folder(case) / "metrics.csv")
+        n_ep = max(r["episode"] for r in metrics)
+        n_seeds = max(r["seed"] for r in metrics) + 1
+        cd = np.full((n_ep, n_seeds), np.nan)
+        for r in metrics:
+            cd[r["episode"] - 1, r["seed"]] = r["cd_late_mean"]
+        first = None
+        if target is not None:
+            first = [
+                int(np.argmax(cd[:, s] <= target)) + 1
+                if (cd[:, s] <= target).any()
+                else None
+                for s in range(n_seeds)
+            ]
+        rows.append(
+            {
+                "case": case,
+                "cd_per_episode_mean": np.nanmean(cd, axis=1).tolist(),
+                "cd_per_episode_std": np.nanstd(cd, axis=1).tolist(),
+                "first_episode_reaching_95": first,
+            }
+        )
+    return rows
+
+
+def _ablation_reference(prep, settings, progress: bool) -> dict | None:
+    """The sweep of the same flow, or its two points measured once in the ablation
+    folder (``reference_points.json``) for all three cases."""
+
+    ref = find_reference(settings, prep.args.reference)
+    if ref is None:
+        ref = static_points(
+            settings,
+            prep.path,
+            progress=progress,
+            source="two static runs (eps 0 and the corner), measured once for the "
+            f"three cases in {prep.path}",
+        )
+    return ref
+
+
+def _ablation_report(run: runfolder.Run, cases: dict, ref) -> dict | None:
+    """The ablation's table (``ablation.json``) and figure (``ablation.png``); None
+    in a process other than the first of several (it writes nothing)."""
+    target = None
+    if ref is not None:
+        target = ref["cd0"] - 0.95 * (ref["cd0"] - ref["best"]["cd"])
+    if not runfolder.writes_here():  # several processes: the first one reads and writes
+        return None
+    rows = ablation_table(run.path, target)
+    s = cases["I"]
+    fig = figures.compare_runs(
+        [run.path / options.case_folder(c) for c in options.CASE_ORDER],
+        [ABLATION_LABELS[c] for c in options.CASE_ORDER],
+        ref,
+        run.path / "ablation.png",
+        title=f"Kalman ablation, sensor noise std {s.sensor_noise:g}, {s.seeds} seeds",
+        cd_label=f"Cd (true, t ≥ {s.t_late:g})",
+    )
+    result = {
+        "sensor_noise": s.sensor_noise,
+        "seeds": s.seeds,
+        "episodes": s.episodes,
+        "reference": None
+        if ref is None
+        else {
+            "source": ref.get("source"),
+            "cd0": float(ref["cd0"]),
+            "cd_star": float(ref["best"]["cd"]),
+        },
+        "target_cd_95": target,
+        "cases": rows,
+        "run_dir": str(run.path),
+        "figure": str(fig),
+    }
+    files.atomic_write(run.path / "ablation.json", json.dumps(result, indent=2))
+    return result
+
+

@@ -37,11 +37,14 @@ import time
 
 import numpy as np
 
-from agents import runfolder
-from agents.settings import SettingsBase, SettingsError, require
+from agents import checkpoint, runfolder
+from agents.settings import SettingsError, require
+from agents.td3 import TD3Config
+from agents.trainer import TrainConfig, make_trainer, restore_state, train_loop
 from experiments import cli
-from experiments.flow_experiment import td3_params
-from experiments.flow_records import (
+from experiments.flowrl import figures
+from experiments.flowrl.experiment import td3_params
+from experiments.flowrl.records import (
     episode_stats,
     history_template,
     read_metrics,
@@ -49,14 +52,23 @@ from experiments.flow_records import (
     write_metrics,
     write_trace,
 )
-from jaxflow import files, paper, validate
-from jaxflow.envs.cylinders import CASES, REWARD_PARAMS
+from experiments.tank.settings import (
+    STUDY_TASKS,
+    FigureSettings,
+    TankLink,
+    TankSettings,
+    TankStudySettings,
+    TankUnreachable,
+    reference,
+    study_folder,
+)
+from jaxflow import files, validate
+from jaxflow.envs.cylinders import CASES, REWARD_PARAMS, EnvParams
+from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
+from jaxflow.filters import KalmanParams
+from jaxflow.tank.env import TankAborted, TankLinkLost, make_tank_env
 
 COMMAND = "experiments.tank_drag_reduction"
-TASKS = ("drag", "power")
-REFERENCES = ("paper", "surrogate")
-#: The paper's tank results (Fan et al., Sec. 4): Cd0 at rest, best static Cd*.
-PAPER_TANK = {"cd0": paper.TANK_CD0, "cd_star": paper.TANK_CD_STAR}
 #: The late window starts this long after control goes live (tank seconds): about
 #: five response times of the wake, as t >= t_start + 5 D/U does in simulation.
 LATE_S = 5.0
@@ -67,170 +79,19 @@ SEED_INFO = "seed.json"
 _TRANSITION_BYTES = 4 * 16
 
 
-def _check(fn, *args, **kwargs):
-    return fn(*args, **kwargs, error=SettingsError)
-
-
-@dataclasses.dataclass(frozen=True)
-class TankSettings(SettingsBase):
-    """What a tank training run computes (frozen; stored in the run's config.json,
-    compared on ``--resume``).
-
-    Defaults: case I (the paper's headline tank case), 10 episodes, the paper's TD3
-    (2 x 256, lr 1e-4, batch 512, 1000 updates, N(0, 0.1^2), 0.01^2 for power).
-    ``explore_std = None`` means 0.1 (drag) or 0.01 (power); ``cd0 = None`` (power)
-    measures Cd0 with a still tow.
-    """
-
-    case: str = "I"
-    task: str = "drag"
-    episodes: int = 10
-    seeds: int = 1
-    seed: int = 0
-    eval_every: int | None = None
-    updates: int = paper.UPDATES_PER_EPISODE
-    learning_rate: float = paper.LEARNING_RATE
-    batch_size: int = paper.BATCH_SIZE
-    hidden: tuple[int, ...] = paper.HIDDEN
-    explore_std: float | None = None
-    gamma: float = paper.GAMMA
-    tau: float = paper.TAU
-    target_noise: float = paper.TARGET_NOISE
-    noise_clip: float = paper.NOISE_CLIP
-    cd0: float | None = None
-    reference: str = "paper"
-
-    def check(self) -> None:
-        _check(validate.choice, "case", self.case, CASES)
-        _check(validate.choice, "task", self.task, TASKS)
-        _check(validate.choice, "reference", self.reference, REFERENCES)
-        for name in ("episodes", "seeds", "updates", "batch_size"):
-            _check(validate.integer, name, getattr(self, name), minimum=1)
-        _check(validate.integer, "seed", self.seed, minimum=0)
-        if self.eval_every is not None:
-            _check(validate.integer, "eval_every", self.eval_every, minimum=1)
-        if not self.hidden or any(w < 1 for w in self.hidden):
-            raise SettingsError(
-                f"hidden must be one or more layer widths >= 1, got {self.hidden!r}"
-            )
-        _check(validate.number, "learning_rate", self.learning_rate, low=0,
-               low_open=True)
-        _check(validate.number, "gamma", self.gamma, low=0, high=1)
-        _check(validate.number, "tau", self.tau, low=0, low_open=True, high=1)
-        for name in ("target_noise", "noise_clip"):
-            _check(validate.number, name, getattr(self, name), low=0)
-        if self.explore_std is None:
-            self._set("explore_std", 0.01 if self.task == "power" else 0.1)
-        _check(validate.number, "explore_std", self.explore_std, low=0)
-        if self.cd0 is not None and self.task != "power":
-            raise SettingsError("cd0 is eta's Cd0: it needs task 'power'")
-
-    @property
-    def reward(self) -> str:
-        return "power" if self.task == "power" else CASES[self.case]["reward"]
-
-    @property
-    def filter(self) -> str:
-        return CASES[self.case]["filter"]
-
-    @property
-    def one_action(self) -> bool:
-        return self.task == "power"
-
-    @property
-    def name(self) -> str:
-        """``tank-power`` or ``tank-case-I``: the default run folder's name."""
-        return "tank-power" if self.task == "power" else f"tank-case-{self.case}"
-
-
-@dataclasses.dataclass(frozen=True)
-class TankLink(SettingsBase):
-    """How to reach the tank and how patiently to talk to it: its protocol T URL,
-    the seconds per call, and the aborted tows retried per seed. None of it changes
-    what a run computes, so all of it may change on ``--resume``."""
-
-    url: str
-    timeout_s: float = 10.0
-    retries: int = 3
-
-    def check(self) -> None:
-        if not self.url.startswith("http://"):
-            raise SettingsError(
-                f"the tank's URL must be http://host:port/, got {self.url!r}"
-            )
-        _check(validate.number, "timeout_s", self.timeout_s, low=0, low_open=True)
-        _check(validate.integer, "retries", self.retries, minimum=0)
-
-
-@dataclasses.dataclass(frozen=True)
-class FigureSettings:
-    """What the main job's figures (``experiments.flow_control_plots``) read of a
-    run's settings, for a tank run: the tank's eps_max and still part (t_start)."""
-
-    reward: str
-    filter: str
-    one_action: bool
-    eps_max: float
-    t_start: float
-    preset: str = "tank"
-
-    @classmethod
-    def of(cls, settings: TankSettings, facts: dict) -> FigureSettings:
-        return cls(
-            reward=settings.reward,
-            filter=settings.filter,
-            one_action=settings.one_action,
-            eps_max=float(facts["eps_max"]),
-            t_start=float(facts["still_s"]),
-        )
-
-
 @dataclasses.dataclass(frozen=True)
 class RunRecord:
-    """What :func:`experiments.flow_records.summarise` reads of an experiment, as the
+    """What :func:`experiments.flowrl.records.summarise` reads of an experiment, as the
     run's manifest stores it (so a finished run is summarised without a tank)."""
 
     cd0: float | None
     flow_params: object  # jaxflow.envs.cylinders.EnvParams
 
 
-def reference(settings: TankSettings, facts: dict) -> dict:
-    """Cd0, Cd* and, where known, the best static eta and its curve (the dashed lines
-    of the figures): the paper's tank numbers, or the emulator's surrogate map."""
-    eps_max = float(facts["eps_max"])
-    ref = {
-        "source": "paper's tank",
-        "cd0": PAPER_TANK["cd0"],
-        "best": {"cd": PAPER_TANK["cd_star"], "eps1": -eps_max, "eps2": eps_max},
-    }
-    if settings.reference == "surrogate":
-        from jaxflow.tank import surrogate as ts
-
-        cd0, _ = ts.static_coefficients(0.0, 0.0)
-        cd_star, _ = ts.static_coefficients(-1.0, 1.0)
-        s = np.linspace(0.0, 1.0, 21)
-        eta = np.asarray(ts.static_eta(s), float)
-        i = int(np.argmax(eta))
-        ref.update(
-            source="surrogate's static map",
-            cd0=float(cd0),
-            best={"cd": float(cd_star), "eps1": -eps_max, "eps2": eps_max},
-            eta_max={"eta": float(eta[i]), "eps2": float(s[i] * eps_max)},
-            eta_curve={"eps2": (s * eps_max).tolist(), "eta": eta.tolist()},
-        )
-    return ref
-
-
-class TankUnreachable(RuntimeError):
-    """No tank answers at the URL before the run starts (no run folder is made)."""
-
-
 def connect(link: TankLink, settings: TankSettings, *, token=None, on_step=None):
     """The :class:`jaxflow.tank.env.TankEnv` at ``link.url`` (one ``tank.info``
     call); :class:`TankUnreachable` if nothing answers, :class:`SettingsError` if
     what answers is not a protocol T1 tank."""
-    from jaxflow.tank.env import TankLinkLost, make_tank_env
-
     try:
         return make_tank_env(
             link.url,
@@ -256,11 +117,6 @@ class TankExperiment:
     or a still tow's."""
 
     def __init__(self, settings: TankSettings, base_env, *, cd0: float | None = None):
-        from agents.td3 import TD3Config
-        from agents.trainer import TrainConfig, make_trainer
-        from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
-        from jaxflow.filters import KalmanParams
-
         s = self.settings = require(settings, TankSettings, "TankExperiment: settings")
         self.base_env = base_env
         self.facts = self.base_env.facts
@@ -412,10 +268,6 @@ def run_seed(
     """Train seed ``k`` in ``run``'s ``seed-K`` (continuing its checkpoint if there
     is one), retrying an aborted tow ``retries`` times; ``stop_after`` ends after
     that many of its episodes. Returns the state."""
-    from agents import checkpoint
-    from agents.trainer import restore_state, train_loop
-    from jaxflow.tank.env import TankAborted
-
     s = exp.settings
     seed_dir = run.path / f"seed-{k}"
     seed_dir.mkdir(parents=True, exist_ok=True)
@@ -545,9 +397,6 @@ def gather(run: runfolder.Run, seeds: int, episodes: int) -> dict:
 def report(settings: TankSettings, run: runfolder.Run, wall: float) -> dict:
     """The run folder's metrics.csv, summary.json and figures, from what the folder
     holds (no tank needed); returns the summary."""
-    from experiments import flow_control_plots as figs
-    from jaxflow.envs.cylinders import EnvParams
-
     facts = run.manifest["tank"]
     record = RunRecord(
         cd0=run.manifest.get("cd0"),
@@ -561,10 +410,10 @@ def report(settings: TankSettings, run: runfolder.Run, wall: float) -> dict:
     results["tank"] = facts
     results["tows"] = _tow_timing(run.path, settings.seeds)
     plot = FigureSettings.of(settings, facts)
-    paths = [figs.learning_curve(run.path, plot, ref)]
-    paths.append(figs.traces(run.path / "seed-0", plot, path=run.file("traces.png")))
+    paths = [figures.learning_curve(run.path, plot, ref)]
+    paths.append(figures.traces(run.path / "seed-0", plot, path=run.file("traces.png")))
     if settings.reward == "power":
-        paths.append(figs.power_gain(run.path, plot, record.cd0, ref))
+        paths.append(figures.power_gain(run.path, plot, record.cd0, ref))
     results["figures"] = [str(p) for p in paths if p is not None]
     results["summary_json"] = str(run.file("summary.json"))
     files.atomic_write(run.file("summary.json"), json.dumps(results, indent=2))
@@ -701,3 +550,131 @@ def _tow_timing(run_dir: pathlib.Path, seeds: int) -> dict:
         "start_episode_wait_s_median": float(np.median(waits)),
         "n": len(gaps),
     }
+
+
+def study_table(out: pathlib.Path, reader=None) -> list[dict]:
+    """The study's rows from its task folders (``reader(name, parse)`` reads a file
+    of the study, ``name`` relative to it; default: plain reads)."""
+    def plain(name, parse):
+        return parse(pathlib.Path(out) / name)
+
+    read = reader or plain
+    rows = []
+    for case, task in STUDY_TASKS:
+        sub = study_folder(pathlib.Path(""), case, task)
+        summary = read(str(sub / "summary.json"),
+                       lambda p: runfolder.read_json(p, "summary"))
+        metrics = read(str(sub / "metrics.csv"), read_metrics)
+        n_ep = max(r["episode"] for r in metrics)
+        n_seeds = max(r["seed"] for r in metrics) + 1
+        key = "reward_late_mean" if task == "power" else "cd_late_mean"
+        x = np.full((n_ep, n_seeds), np.nan)
+        for r in metrics:
+            x[r["episode"] - 1, r["seed"]] = r[key]
+        ref = summary.get("reference", {})
+        rows.append(
+            {
+                "task": "power" if task == "power" else f"case {case}",
+                "quantity": "eta" if task == "power" else "Cd",
+                "first_mean": float(np.mean(x[0])),
+                "first_std": float(np.std(x[0])),
+                "last_mean": float(np.mean(x[-1])),
+                "last_std": float(np.std(x[-1])),
+                "first_episode_reaching_95": ref.get("first_episode_reaching_95"),
+                "static_eta_max": (summary.get("static_eta_max") or {}).get("eta"),
+                "eps_last_mean": [
+                    float(np.mean(summary["eps1_late_mean"][-1])),
+                    float(np.mean(summary["eps2_late_mean"][-1])),
+                ],
+                "episodes": n_ep,
+                "seeds": n_seeds,
+            }
+        )
+    return rows
+
+
+def _task_files(k: int) -> list[str]:
+    """What a resume needs of the first ``k`` (finished) tasks."""
+    out = []
+    for case, task in STUDY_TASKS[:k]:
+        sub = study_folder(pathlib.Path(""), case, task)
+        out += [str(sub / "summary.json"), str(sub / "metrics.csv")]
+    return out
+
+
+def run_tasks(prep, link, *, token=None, progress=True, stop_after=None):
+    """Every task not yet finished, one after another, against ``link``'s tank;
+    ``stop_after`` (tests) stops inside the first task it falls in (episodes over
+    that task's seeds). Returns the study's results, or None when stopped early."""
+    s, stored = prep.settings, prep.run
+    if stored is not None and stored.finished:
+        print(f"{prep.path}: the study is finished; writing its table and figure "
+              "from the stored results, training nothing", flush=True)
+        return study_report(stored, s)
+    study = prep.start(
+        total=len(STUDY_TASKS),
+        unit="tasks",
+        extra={"tasks": [list(t) for t in STUDY_TASKS], "link": link.to_dict()},
+    )
+    with study:
+        for k, (case, task) in enumerate(STUDY_TASKS):
+            if study.done > k:
+                continue  # finished (its files were checked when the study opened)
+            sub = study_folder(study.path, case, task)
+            exists = (sub / runfolder.MANIFEST).is_file()
+            print(f"{task} case {case}: {'resuming' if exists else 'starting'} "
+                  f"{sub}", flush=True)
+            result = run(
+                s.task_settings(case, task), sub, link=link, resume=exists,
+                token=token, progress=progress, stop_after=stop_after,
+            )
+            if result is None:
+                return None
+            study.progress(k + 1, files=_task_files(k + 1))
+        results = study_report(study, s)
+        study.finish()
+    return results
+
+
+def label(case: str) -> str:
+    """``case I: drag-lift reward, Kalman filter`` (from ``CASES``)."""
+    c = CASES[case]
+    filt = "Kalman filter" if c["filter"] == "kalman" else "no filter"
+    return f"case {case}: {c['reward']} reward, {filt}"
+
+
+def study_report(run: runfolder.Run, settings: TankStudySettings) -> dict:
+    """The table (study.json) and the cases' figure, from the task folders."""
+    rows = study_table(
+        run.path, reader=lambda name, parse: run.require(name, reader=parse)
+    )
+    facts = run.require(
+        str(study_folder(pathlib.Path(""), "I", "drag") / runfolder.MANIFEST),
+        reader=lambda p: runfolder.read_json(p, "manifest"),
+    ).get("tank")
+    ref = reference(settings.task_settings("I", "drag"), facts)
+    cases = [case for case, task in STUDY_TASKS if task == "drag"]
+    fig = figures.compare_runs(
+        [study_folder(run.path, c, "drag") for c in cases],
+        [label(c) for c in cases],
+        ref,
+        run.path / "cases.png",
+        title=f"tank, {rows[0]['seeds']} seeds",
+        cd_label="Cd (measured, t ≥ still + 5 s)",
+    )
+    results = {"rows": rows, "figure": str(fig), "run_dir": str(run.path)}
+    files.atomic_write(run.path / "study.json", json.dumps(results, indent=2))
+    return results
+
+
+def run_study(prep: cli.Prepared, link: TankLink, *, token=None):
+    """The study in the prepared folder: on a new study the tank is reached and the
+    run sized before the folder is made, then :func:`run_tasks`; returns the study's
+    results (None when stopped early), written as ``--json`` too."""
+    if not prep.resumed:
+        first = prep.settings.task_settings(*STUDY_TASKS[0])
+        env = connect(link, first, token=token)
+        check_fits(first, env.n_actions)
+    results = run_tasks(prep, link, token=token, progress=not prep.args.no_progress)
+    runfolder.write_output_json(prep.args.json, results)
+    return results

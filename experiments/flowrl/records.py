@@ -3,8 +3,8 @@
 eps2, the return, and the deterministic evaluation's ``eval_*``), ``metrics.csv``
 written and read, the episode traces (``traces/episode_NNN.npz``), and the final
 numbers of ``summary.json`` (:func:`summarise`). Shared by the simulated runs
-(``experiments.flow_control``) and the tank's (``experiments.tank_control``);
-``experiments.flow_control`` re-exports every name.
+(``experiments.flowrl.training``) and the tank's (``experiments.tank.control``);
+``experiments.flowrl.training`` re-exports every name.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import numpy as np
 from jaxflow import files
 
 if TYPE_CHECKING:
-    from experiments.flow_experiment import Experiment
-    from experiments.flow_settings import Settings
+    from experiments.flowrl.experiment import Experiment
+    from experiments.flowrl.settings import Settings
 
 
 STATS = ("cd", "cl", "eps1", "eps2")

@@ -2,8 +2,8 @@
 (the figures' dashed lines, the summary's 95 % episode), from the static sweep of the
 same flow (:func:`find_reference`, :func:`sweep_reference`) or, without one, two
 static runs measured once and kept in the run folder (:func:`static_points`); the
-reference a :func:`experiments.flow_control.run` is given, checked
-(:func:`resolve_reference`), and its label in a figure. ``experiments.flow_control``
+reference a :func:`experiments.flowrl.training.run` is given, checked
+(:func:`resolve_reference`), and its label in a figure. ``experiments.flowrl.training``
 re-exports every name.
 """
 
@@ -18,17 +18,20 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from agents.settings import SettingsError
+from experiments import static_sweep
+from experiments.static_sweep import same_flow
 from jaxflow import files, validate
+from jaxflow.wake import developed_wake
 
 if TYPE_CHECKING:
-    from experiments.flow_experiment import Experiment
-    from experiments.flow_settings import Settings
+    from experiments.flowrl.experiment import Experiment
+    from experiments.flowrl.settings import Settings
 
 
 def find_reference(settings: Settings, path=None) -> dict | None:
     """The static sweep's summary (Cd0, Cd*, eta curve) for the same flow, if any:
     ``path`` (a sweep folder or its summary.json), else ``runs/sweep-<preset>``.
-    Without one, :func:`experiments.flow_control.run` measures the two points
+    Without one, :func:`experiments.flowrl.training.run` measures the two points
     itself (:func:`static_reference`).
     """
     return sweep_reference(settings.flow_config(), path)
@@ -79,7 +82,6 @@ def sweep_reference(flow, path=None) -> dict | None:
             stored = json.loads(config.read_text()).get("flow")
         except (OSError, UnicodeDecodeError, ValueError, AttributeError):
             raise SettingsError(f"{flag}: {config} is unreadable") from None
-        from experiments.static_sweep import same_flow
 
         mine = json.loads(json.dumps(flow.to_dict()))
         if stored is not None and not same_flow(stored, mine):
@@ -136,7 +138,6 @@ def static_points(
     """
     import jax
 
-    from experiments import static_sweep
 
     task = settings.task()
     flow = task.flow
@@ -171,8 +172,6 @@ def static_points(
         flush=True,
     )
     if wake is None:
-        from jaxflow.wake import developed_wake
-
         wake = developed_wake(
             flow,
             task.t_start,
@@ -236,7 +235,7 @@ def check_reference(reference) -> None:
 
 
 def resolve_reference(settings: Settings, reference):
-    """``reference`` as :func:`experiments.flow_control.run` takes it: False (none),
+    """``reference`` as :func:`experiments.flowrl.training.run` takes it: False (none),
     a dict (used as it is), or a sweep folder / None (the sweep of the same flow, or
     None if there is none: then the run measures the two points)."""
     if reference is False:

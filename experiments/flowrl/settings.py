@@ -5,7 +5,7 @@
 (Fan et al., arXiv 2003.03419, Sec. 3): the flow, the task, the TD3 agent; what they
 build (the flow, the task, the memory a run needs, the automatic chunk length); and
 what a run folder's manifest records of them (:func:`options_of`,
-:func:`manifest_extra`). ``experiments.flow_control`` re-exports every name.
+:func:`manifest_extra`). ``experiments.flowrl.training`` re-exports every name.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ import numpy as np
 
 from agents import runfolder
 from agents.settings import SettingsBase, SettingsError
-from experiments import cli
-from experiments.cli import MIN_CELLS_PER_D
-from jaxflow import paper, validate
-from jaxflow.envs.cylinders import CASES, FILTERS, PRESETS, REWARDS
+from jaxflow import config, paper, validate
+from jaxflow.bodies import IMMERSIONS
+from jaxflow.envs.cylinders import CASES, FILTERS, PRESETS, REWARDS, CylinderTask
+from jaxflow.wake import HISTORY
 
 #: The commands whose run folders this library writes.
 DRAG_COMMAND = "experiments.drag_reduction"
@@ -58,7 +58,7 @@ class Settings(SettingsBase):
 
     The flow: ``preset`` at ``cells_per_d`` with ``re``, ``domain`` (length, height in
     D), ``immersion`` (None: the preset's) and ``dt`` (None:
-    :func:`experiments.cli.default_dt`; a given one must divide the 0.12 D/U control
+    :func:`jaxflow.config.default_dt`; a given one must divide the 0.12 D/U control
     interval into whole steps). The late window, over which every per-episode number
     is averaged, is ``t >= t_start + t_settle`` up to ``t_end``.
 
@@ -104,9 +104,6 @@ class Settings(SettingsBase):
     capacity: int | None = None  # None: every transition of the run (<= 1e6)
 
     def check(self) -> None:
-        from jaxflow.bodies import IMMERSIONS
-        from jaxflow.wake import HISTORY
-
         if self.case is not None:
             validate.choice("case", self.case, tuple(CASES), error=SettingsError)
             for k, v in CASES[self.case].items():
@@ -117,7 +114,7 @@ class Settings(SettingsBase):
         validate.integer(
             "cells_per_d",
             self.cells_per_d,
-            minimum=MIN_CELLS_PER_D,
+            minimum=config.MIN_CELLS_PER_D,
             error=SettingsError,
         )
         if self.re is not None:
@@ -181,7 +178,10 @@ class Settings(SettingsBase):
             raise SettingsError("reward 'power' needs one_action=True (eps1 = -eps2)")
         # -- what the flow makes of them ------------------------------------------
         flow = self.flow_config()
-        steps = cli.steps_per_interval(flow.dt, paper.ACTION_DT)
+        try:
+            steps = config.steps_per_interval(flow.dt)
+        except ValueError as err:
+            raise SettingsError(str(err)) from None
         if steps > HISTORY:
             raise SettingsError(
                 f"dt = {flow.dt:g} makes a control interval {steps} steps; the "
@@ -228,32 +228,32 @@ class Settings(SettingsBase):
         return {
             "cells_per_d": self.cells_per_d,
             "projections": self.projections,
-            **cli.flow_options(self),
+            **config.option_changes(self),
         }
 
     @property
     def time_step(self) -> float:
-        """``dt``, or :func:`experiments.cli.default_dt` at this resolution and these
+        """``dt``, or :func:`jaxflow.config.default_dt` at this resolution and these
         flow options."""
         if self.dt is not None:
             return self.dt
-        from jaxflow.config import PRESETS as FLOWS
-
-        return cli.default_dt(
-            FLOWS[self.preset], self.flow_changes(), interval=paper.ACTION_DT
-        )
+        try:
+            return config.default_dt(
+                config.PRESETS[self.preset], self.flow_changes(),
+                interval=paper.ACTION_DT,
+            )
+        except ValueError as err:
+            raise SettingsError(str(err)) from None
 
     def flow_config(self):
-        from jaxflow.config import PRESETS as FLOWS
-
         try:
-            return FLOWS[self.preset](**self.flow_changes(), dt=self.time_step)
+            return config.PRESETS[self.preset](
+                **self.flow_changes(), dt=self.time_step
+            )
         except ValueError as err:
             raise SettingsError(str(err).strip().splitlines()[0]) from None
 
     def task(self):
-        from jaxflow.envs.cylinders import CylinderTask
-
         flow = self.flow_config()
         try:
             return CylinderTask(
@@ -317,7 +317,7 @@ class Settings(SettingsBase):
 
 
 #: The command-line option (``argparse`` dest) of each setting, for a run folder made
-#: through :func:`experiments.flow_control.run` with a path, so that the command's
+#: through :func:`experiments.flowrl.training.run` with a path, so that the command's
 #: ``--resume DIR`` takes it.
 OPTION_OF = {
     "preset": "preset",
@@ -348,7 +348,8 @@ OPTION_OF = {
 
 def options_of(settings: Settings, reference=None) -> dict:
     """The command-line options that rebuild ``settings`` (the manifest's
-    ``options`` of a run made by :func:`experiments.flow_control.run` from a path)."""
+    ``options`` of a run made by :func:`experiments.flowrl.training.run` from a
+    path)."""
     out = {dest: getattr(settings, name) for name, dest in OPTION_OF.items()}
     out["hidden"] = list(settings.hidden)
     out["reference"] = (

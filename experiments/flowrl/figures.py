@@ -27,10 +27,12 @@ import pathlib
 
 import numpy as np
 
+from experiments.flowrl.records import read_metrics
+from experiments.flowrl.reference import reference_label
+from experiments.plots import pyplot
+
 
 def _plt():
-    from experiments.plots import pyplot
-
     return pyplot()
 
 
@@ -53,8 +55,6 @@ def _t_late(settings) -> float:
 
 
 def _table(run_dir: pathlib.Path):
-    from experiments.flow_records import read_metrics
-
     rows = read_metrics(run_dir / "metrics.csv")
     episodes = sorted({r["episode"] for r in rows})
     seeds = sorted({r["seed"] for r in rows})
@@ -118,8 +118,6 @@ def learning_curve(run_dir, settings, ref=None, path=None):
                 + ("" if n_seeds == 1 else f" (mean of {n_seeds} seeds)"),
             )
         if q == "cd" and ref is not None:
-            from experiments.flow_reference import reference_label
-
             ax.axhline(
                 ref["cd0"],
                 color="k",

@@ -1,7 +1,7 @@
 """The progress bar of a flow-control run: tqdm over one seed's actions (the seeds
 act at once), training episodes' and evaluations', naming the phase (compiling,
 acting, updates, evaluation) and the latest Cd, Cl; a line per finished episode.
-``experiments.flow_control`` re-exports it (as ``_ProgressBar`` too).
+``experiments.flowrl.training`` re-exports it (as ``_ProgressBar`` too).
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from experiments.flow_experiment import Experiment
-    from experiments.flow_settings import Settings
+    from experiments.flowrl.experiment import Experiment
+    from experiments.flowrl.settings import Settings
 
 
 def total_actions(settings: Settings, n_actions: int, done: int | None = None) -> int:

@@ -1,7 +1,7 @@
-"""The experiment a flow-control :class:`~experiments.flow_settings.Settings`
+"""The experiment a flow-control :class:`~experiments.flowrl.settings.Settings`
 describes: the cylinders' environment (with the Kalman filter of case I), the TD3
 agent's configuration and hyperparameters, and the trainer of ``agents.trainer``
-(:class:`Experiment`); the action times of a task. ``experiments.flow_control``
+(:class:`Experiment`); the action times of a task. ``experiments.flowrl.training``
 re-exports every name.
 """
 
@@ -12,9 +12,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from agents.settings import require
-from experiments.flow_records import history_template
-from experiments.flow_settings import Settings
-from jaxflow.envs.cylinders import REWARD_PARAMS
+from agents.td3 import TD3Config, TD3Params, seed_keys
+from agents.trainer import TrainConfig, host_tree, make_trainer
+from experiments.flowrl.records import history_template
+from experiments.flowrl.settings import Settings
+from jaxflow.envs.cylinders import (
+    REWARD_PARAMS,
+    make_cylinder_env,
+    uncontrolled_mean_cd,
+)
+from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
+from jaxflow.filters import KalmanParams
 
 if TYPE_CHECKING:
     from agents.td3 import TD3Params
@@ -25,7 +33,6 @@ def td3_params(s) -> TD3Params:
     simulated flow's :class:`Settings`, the tank's ``TankSettings``)."""
     import jax.numpy as jnp
 
-    from agents.td3 import TD3Params
 
     return TD3Params(
         **{
@@ -59,11 +66,6 @@ class Experiment:
 
     def __init__(self, settings: Settings, *, progress: bool = True, cache=None):
 
-        from agents.td3 import TD3Config
-        from agents.trainer import TrainConfig, make_trainer
-        from jaxflow.envs.cylinders import make_cylinder_env, uncontrolled_mean_cd
-        from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
-        from jaxflow.filters import KalmanParams
 
         s = self.settings = require(settings, Settings, "Experiment(): settings")
         self.task = s.task()
@@ -106,7 +108,6 @@ class Experiment:
     def keys(self):
         import jax
 
-        from agents.td3 import seed_keys
 
         base = jax.random.PRNGKey(self.settings.seed)
         return seed_keys(jax.random.fold_in(base, 0), self.settings.seeds), (
@@ -125,7 +126,6 @@ class Experiment:
         """Seed ``seed``'s flow state at the end of the last episode."""
         import jax
 
-        from agents.trainer import host_tree
 
         env_state = carry.env_state
         env_state = getattr(env_state, "env", env_state)  # under the Kalman wrapper
