@@ -18,7 +18,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from agents.settings import SettingsError
-from jaxflow import files, validate
+from jaxflow import files, paper, static, validate
+from jaxflow import wake as wakes
+from jaxflow.config import same_flow
 
 if TYPE_CHECKING:
     from experiments.flow_experiment import Experiment
@@ -79,8 +81,6 @@ def sweep_reference(flow, path=None) -> dict | None:
             stored = json.loads(config.read_text()).get("flow")
         except (OSError, UnicodeDecodeError, ValueError, AttributeError):
             raise SettingsError(f"{flag}: {config} is unreadable") from None
-        from experiments.static_sweep import same_flow
-
         mine = json.loads(json.dumps(flow.to_dict()))
         if stored is not None and not same_flow(stored, mine):
             if path is not None:
@@ -136,13 +136,10 @@ def static_points(
     """
     import jax
 
-    from experiments import static_sweep
-
     task = settings.task()
     flow = task.flow
-    defaults = static_sweep.build_parser()
-    t_settle = float(defaults.get_default("t_settle"))
-    t_average = float(defaults.get_default("t_average"))
+    t_settle = float(paper.T_SETTLE)
+    t_average = float(static.T_AVERAGE)
     eps_max = float(min(settings.eps_max, flow.max_rotation))
     key = {
         "flow": json.loads(json.dumps(flow.to_dict())),
@@ -171,18 +168,14 @@ def static_points(
         flush=True,
     )
     if wake is None:
-        from jaxflow.wake import developed_wake
-
-        wake = developed_wake(
+        wake = wakes.developed_wake(
             flow,
             task.t_start,
             progress=progress,
             directory=cache,
             desc=f"{flow.name} Re={flow.re:g}: {WAKE_DESC}",
         )
-    runner = static_sweep.make_batch_runner(
-        flow, n_settle, n_average, int(defaults.get_default("chunk"))
-    )
+    runner = static.make_batch_runner(flow, n_settle, n_average, static.CHUNK)
     rotations = np.concatenate([np.zeros((2, 1)), points], axis=1)
     from tqdm.auto import tqdm
 

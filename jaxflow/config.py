@@ -13,6 +13,7 @@ g/D = 0.2. The numbers themselves are written once, in :mod:`jaxflow.paper`.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -218,6 +219,24 @@ class FlowConfig:
         d = dataclasses.asdict(self)
         d["bodies"] = [dataclasses.asdict(b) for b in self.bodies]
         return d
+
+
+def same_flow(stored: dict, current: dict) -> bool:
+    """Whether a stored flow (a run folder's ``flow``, :meth:`FlowConfig.to_dict`) is
+    the flow about to run.
+
+    Flow-config fields added since the folder was written compare at their defaults,
+    so a newer version of the code can still resume an older run (the numerics'
+    scheme version is checked by the run protocol).
+    """
+    defaults = {
+        f.name: f.default
+        for f in dataclasses.fields(FlowConfig)
+        if f.default is not dataclasses.MISSING
+    }
+    base = json.loads(json.dumps(defaults))
+    a, b = json.loads(json.dumps(stored)), json.loads(json.dumps(current))
+    return {**base, **a} == {**base, **b}
 
 
 #: Below the stability limit by this factor where the time step is scaled.

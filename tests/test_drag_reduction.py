@@ -391,10 +391,10 @@ def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys, monkeypat
     def computed(*a, **k):
         raise AssertionError("computed on the resume of a finished ablation")
 
-    from experiments import static_sweep
+    from jaxflow import static
 
     monkeypatch.setattr(flow_control, "Experiment", computed)
-    monkeypatch.setattr(static_sweep, "make_batch_runner", computed)
+    monkeypatch.setattr(static, "make_batch_runner", computed)
     assert kalman_ablation.main(["--resume", str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert printed.count("the run is finished") == 3 and "| III |" in printed
@@ -408,8 +408,7 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
     them, lists every figure, and warns about the overlapping bands once."""
     import warnings
 
-    from experiments import static_sweep
-    from jaxflow import brinkman
+    from jaxflow import brinkman, static
     from jaxflow.bodies import BandOverlapWarning
     from jaxflow.wake import developed_wake
 
@@ -448,7 +447,7 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
         cells_per_d=8, t_start=1.0, t_end=2.0, t_settle=0.75, batch_size=8
     ).flow_config()
     n_settle, n_average = (int(round(t / flow.dt)) for t in (5.0, 10.0))
-    direct = static_sweep.make_batch_runner(flow, n_settle, n_average, 400)
+    direct = static.make_batch_runner(flow, n_settle, n_average, 400)
     wake = developed_wake(flow, 1.0, progress=False)
     for rotation, value in (([0, 0, 0], ref["cd0"]), ([0, -5, 5], ref["cd_star"])):
         cd = direct(wake, np.array([rotation], float))["cd_mean"][0]

@@ -71,7 +71,7 @@ def no_compute(monkeypatch):
     import agents.trainer
     import jaxflow.envs.cylinders
     import jaxflow.wake
-    from experiments import static_sweep
+    from jaxflow import static
 
     forbid(
         monkeypatch,
@@ -80,7 +80,7 @@ def no_compute(monkeypatch):
             (agents.trainer, "make_trainer"),
             (jaxflow.wake, "developed_wake"),
             (jaxflow.envs.cylinders, "make_cylinder_env"),
-            (static_sweep, "make_batch_runner"),
+            (static, "make_batch_runner"),
         ],
     )
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from flows import tiny_three
 
-from jaxflow.config import FlowConfig, paper, single_cylinder
+from jaxflow.config import FlowConfig, paper, same_flow, single_cylinder
 from jaxflow.operators import divergence
 from jaxflow.solver import (
     Forces,
@@ -180,6 +180,14 @@ def test_overlapping_bodies_are_refused():
     with pytest.raises(ValueError, match="overlap"):
         FlowConfig(bodies=(Circle(4, 4, 1, "a"), Circle(4.9, 4, 1, "b")))
 
+
+
+def test_same_flow_tolerates_fields_added_at_their_defaults():
+    current = paper().to_dict()
+    older = {k: v for k, v in paper().to_dict().items() if k != "projections"}
+    assert same_flow(older, current)
+    assert not same_flow({**older, "projections": 1}, current)
+    assert not same_flow({**current, "re": 400.0}, current)
 
 def test_blow_up_names_step_and_time():
     total = np.zeros((10, 3, 2))
