@@ -135,7 +135,7 @@ def _dtype_name(x) -> str:
 
 def flow(args):
     """The flow of the options (default: the paper preset, 384 x 192, float32)."""
-    from experiments.momentum_balance import flow_config
+    from experiments.validation.flows import flow_config
 
     changes = {}
     if args.domain is not None:

@@ -165,7 +165,7 @@ def time_solver(cfg, n: int, repeats: int) -> dict:
 
 def _flow(args):
     """The flow the options ask for (the default dt rule of ``momentum_balance``)."""
-    from experiments.momentum_balance import flow_config
+    from experiments.validation.flows import flow_config
 
     return flow_config(args.preset, args.cells_per_d, cli.flow_changes(args))
 

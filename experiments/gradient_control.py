@@ -226,7 +226,7 @@ def _sweep(flow, path=None) -> tuple[dict, list[dict]] | None:
     """The static sweep of the same flow (``flow_reference.sweep_reference``): its
     summary with its window (``t_settle``, ``t_average``), and its table; a bad one
     is one :class:`RunError` line, before any computing."""
-    from experiments.static_sweep import read_table
+    from experiments.validation.sweep_table import read_table
 
     summary = sweep_summary(flow, path)
     if summary is None:

@@ -21,132 +21,14 @@ the run's manifest; ``--resume RUN_DIR`` continues with the points it lacks.
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import pathlib
 import sys
-import time
 
 from agents import runfolder
-from agents.settings import SettingsBase, SettingsError
 from experiments import cli
-from jaxflow import files, paper, validate
+from experiments.validation import grid
 from jaxflow.envs.cylinders import PRESETS
 
 COMMAND = "experiments.grid_study"
-TABLE = "grid_study.json"
-#: Largest |eps| of the presets' flows (FlowConfig.max_rotation).
-EPS_LIMIT = 5.0
-
-
-@dataclasses.dataclass(frozen=True)
-class GridStudySettings(SettingsBase):
-    preset: str = "paper"
-    cells_per_d: tuple[int, ...] = (24, 32, 48)
-    mask_width: tuple[float, ...] = (1.0,)  # band half-widths, in cells
-    eps_list: tuple[float, ...] = (0.0, 2.5, 5.0)  # eps2 = -eps1
-    re: float | None = None
-    domain: tuple[float, ...] | None = None  # (length, height) in D
-    immersion: str | None = None
-    dt: float | None = None  # None: scaled with the cell (time_step)
-    t_start: float = paper.T_START
-    t_settle: float = paper.T_SETTLE
-    t_average: float = 10.0
-
-    def check(self) -> None:
-        cli.check_flow_fields(self)
-        for name in ("mask_width", "eps_list"):
-            if not getattr(self, name):
-                raise SettingsError(f"{name} must name at least one value")
-        for w in self.mask_width:
-            validate.number("mask_width", w, low=0, low_open=True, error=SettingsError)
-        for e in self.eps_list:
-            validate.number("eps_list", e, error=SettingsError)
-            if abs(e) > EPS_LIMIT:
-                raise SettingsError(
-                    f"eps_list: {e:g} is outside [-{EPS_LIMIT:g}, {EPS_LIMIT:g}] (the "
-                    "flows' largest rotation rate)"
-                )
-        cli.check_point_window(self)
-
-    def flow(self, n: int, w: float):
-        """The flow at ``n`` cells per D and band half-width ``w`` cells."""
-        from jaxflow.config import PRESETS as FLOWS
-
-        make = FLOWS[self.preset]
-        changes = {"cells_per_d": n, "mask_width": w, **cli.flow_options(self)}
-        try:
-            dt = self.dt if self.dt is not None else time_step(make, changes)
-            return make(**changes, dt=dt)
-        except ValueError as err:
-            raise SettingsError(str(err).strip().splitlines()[0]) from None
-
-    def window_steps(self, dt: float) -> tuple[int, int]:
-        """``(n_settle, n_average)``; a start or an average below one step refused."""
-        return cli.point_window_steps(self, dt)
-
-    def points(self):
-        return [(n, w, e) for n in self.cells_per_d for w in self.mask_width
-                for e in self.eps_list]
-
-
-def time_step(make, changes: dict) -> float:
-    """0.0075 * 24 / n (the paper's Courant numbers at every resolution), or 0.8 times
-    the stability limit where that is above it (a higher Re)."""
-    from jaxflow.config import FlowConfig
-
-    dt = FlowConfig.dt * FlowConfig.cells_per_d / changes["cells_per_d"]
-    limit = make(**changes, dt=1e-9).max_stable_dt
-    return dt if dt <= limit else round(cli.DT_SAFETY * limit, 6)
-
-
-def measure(config, wake, eps, n_settle, n_average):
-    """Mean per-body coefficients over ``n_average`` steps after ``n_settle`` at
-    (eps1, eps2) = (-eps, eps) from ``wake``."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    from jaxflow.diagnostics import summarise
-    from jaxflow.solver import Forces, check_finite, make_rollout
-
-    rollout = jax.jit(make_rollout(config, n_settle + n_average))
-    _, f = rollout(wake, jnp.array([0.0, -eps, eps], wake.u.dtype))
-    f = jax.device_get(f)
-    check_finite(Forces(f.total, f.pressure), float(wake.t), config.dt)
-    names = [b.name for b in config.bodies]
-    out = {}
-    for label, forces in (("total", f.total), ("pressure", f.pressure)):
-        c = 2 * np.asarray(forces)[n_settle:]
-        out[label] = summarise(c[..., 0], c[..., 1], config.dt, names)
-    return out
-
-
-def convergence(rows) -> list[dict]:
-    """Per (body treatment, band width, eps) with three or more resolutions: each
-    body's Cd by resolution, the observed order of the three finest and Richardson's
-    estimate from it (None where they do not converge monotonically, which is then
-    the finding: no extrapolation is defensible; ``jaxflow.diagnostics``)."""
-    from jaxflow.diagnostics import extrapolate
-
-    groups = {}
-    for r in rows:
-        key = (r.get("immersion", "brinkman"), r["mask_width"], r["eps"])
-        groups.setdefault(key, []).append(r)
-    out = []
-    for (immersion, w, eps), rs in sorted(groups.items()):
-        rs = sorted(rs, key=lambda r: r["cells_per_d"])
-        if len(rs) < 3:
-            continue
-        fine = rs[-3:]
-        h = [1.0 / r["cells_per_d"] for r in fine]
-        for body in rs[0]["cd"]:
-            p, f0 = extrapolate(h, [r["cd"][body] for r in fine])
-            out.append({"immersion": immersion, "mask_width": w, "eps": eps,
-                        "body": body, "cells": [r["cells_per_d"] for r in rs],
-                        "cd": [r["cd"][body] for r in rs], "order": p,
-                        "extrapolated": f0})
-    return out
 
 
 def build_parser():
@@ -171,112 +53,15 @@ def build_parser():
         default=(0.0, 2.5, 5.0),
         metavar="E[,E...]",
         help="the rates studied, eps2 = -eps1 = E, a comma list (this command "
-        f"studies several; |E| <= {EPS_LIMIT:g}; default 0,2.5,5)",
+        f"studies several; |E| <= {grid.EPS_LIMIT:g}; default 0,2.5,5)",
     )
     cli.add_point_window_arguments(g)
     cli.add_run_arguments(p, run_dir_default="runs/grid-<preset>-<time>")
     return p
 
 
-def build_settings(args) -> GridStudySettings:
-    """The study's settings, every flow and window checked before computing."""
-    s = GridStudySettings(
-        preset=args.preset,
-        cells_per_d=args.cells_per_d,
-        mask_width=args.mask_width,
-        eps_list=args.eps_list,
-        re=args.re,
-        domain=args.domain,
-        immersion=args.immersion,
-        dt=args.dt,
-        t_start=args.t_start,
-        t_settle=args.t_settle,
-        t_average=args.t_average,
-    )
-    for n in s.cells_per_d:
-        for w in s.mask_width:
-            s.window_steps(s.flow(n, w).dt)
-    return s
-
-
-def default_dir(args, settings: GridStudySettings) -> pathlib.Path:
-    return cli.default_run_dir(f"grid-{settings.preset}")
-
-
-def _read_table(path: pathlib.Path) -> dict:
-    table = json.loads(path.read_text())
-    if not isinstance(table, dict) or not isinstance(table.get("rows"), list):
-        raise ValueError("no list of rows")
-    for r in table["rows"]:  # what the resume and convergence() read is there
-        (r["cells_per_d"], r["mask_width"], r["eps"], r["cd"]["main"])
-    return table
-
-
-def run_study(prep: cli.Prepared) -> dict:
-    import warnings
-
-    from jaxflow import wake as wakes
-    from jaxflow.bodies import BandOverlapWarning
-
-    s, path = prep.settings, prep.path / TABLE
-    points = s.points()
-    wakes.check_cache_dir()
-    table = {"preset": s.preset, "rows": []}
-    if prep.resumed and (prep.run.done > 0 or path.is_file()):
-        table = prep.run.require(TABLE, reader=_read_table)
-        if len(table["rows"]) < prep.run.done:
-            raise runfolder.RunError(
-                f"--resume {prep.path}: the manifest records {prep.run.done} points "
-                f"done but {path} holds {len(table['rows'])}; restore it or start a "
-                "new run"
-            )
-    done = {(r["cells_per_d"], r["mask_width"], r["eps"]) for r in table["rows"]}
-    run = prep.start(total=len(points), unit="points")
-    with run, warnings.catch_warnings():
-        warnings.simplefilter("ignore", BandOverlapWarning)  # measured here
-        if prep.resumed and all(p in done for p in points):
-            print(f"{prep.path}: the study is finished ({len(points)} points); "
-                  f"rewriting {TABLE}'s convergence", file=sys.stderr)
-        for n in s.cells_per_d:
-            for w in s.mask_width:
-                cfg = s.flow(n, w)
-                n_settle, n_average = s.window_steps(cfg.dt)
-                wake = None
-                for eps in s.eps_list:
-                    if (n, w, eps) in done:
-                        continue
-                    t0 = time.perf_counter()
-                    if wake is None:
-                        wake = wakes.developed_wake(
-                            cfg, s.t_start, progress=not prep.args.no_progress
-                        )
-                    m = measure(cfg, wake, eps, n_settle, n_average)
-                    t, p = m["total"], m["pressure"]
-                    row = {"cells_per_d": n, "mask_width": w, "eps": eps,
-                           "dt": cfg.dt, "immersion": cfg.immersion,
-                           "cd": {b: t[b]["cd_mean"] for b in t},
-                           "cd_pressure": {b: p[b]["cd_mean"] for b in p},
-                           "main_cl_mean": t["main"]["cl_mean"],
-                           "main_cl_amplitude": t["main"]["cl_amplitude"],
-                           "main_strouhal": t["main"]["strouhal"],
-                           "wall_s": time.perf_counter() - t0}
-                    table["rows"].append(row)
-                    done.add((n, w, eps))
-                    files.atomic_write(path, json.dumps(table, indent=2))
-                    run.progress(len(table["rows"]), files=[TABLE])
-                    cd, cdp = row["cd"], row["cd_pressure"]
-                    print(f"{s.preset} {cfg.immersion} {n} cells/D, band {w:g} cell, "
-                          f"eps {eps:g}: main "
-                          f"Cd {cd['main']:+.4f} (p {cdp['main']:+.4f}), controls "
-                          f"{cd['control1']:+.4f} {cd['control2']:+.4f}, sum "
-                          f"{cd['all']:+.4f}; "
-                          f"main Cl {row['main_cl_mean']:+.3f} amp "
-                          f"{row['main_cl_amplitude']:.3f} St "
-                          f"{row['main_strouhal']:.3f} ({row['wall_s']:.0f} s)",
-                          flush=True)
-        table["convergence"] = convergence(table["rows"])
-        files.atomic_write(path, json.dumps(table, indent=2))
-        run.finish()
+def report(table: dict) -> None:
+    """Each group's convergence on stdout."""
     for c in table["convergence"]:
         cds = ", ".join(
             f"{n}: {v:+.4f}" for n, v in zip(c["cells"], c["cd"], strict=True))
@@ -285,15 +70,15 @@ def run_study(prep: cli.Prepared) -> dict:
               f"{c['body']:>8}: {cds}; order "
               + ("n/a (not monotone)" if ext is None
                  else f"{c['order']:.2f}, Richardson {ext:+.4f}"))
-    return table
 
 
 def main(argv=None) -> dict:
     parser = build_parser()
     with cli.errors(parser):
-        prep = cli.prepare(parser, argv, COMMAND, build=build_settings,
-                           default_dir=default_dir, outputs=("json",))
-        table = run_study(prep)
+        prep = cli.prepare(parser, argv, COMMAND, build=grid.build_settings,
+                           default_dir=grid.default_dir, outputs=("json",))
+        table = grid.run(prep)
+        report(table)
         runfolder.write_output_json(prep.args.json, table)
     return table
 

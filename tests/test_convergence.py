@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from experiments import convergence
+from experiments.validation import convergence as study
 from jaxflow.diagnostics import observed_order, richardson
 
 
@@ -40,7 +41,7 @@ def _result(n, cd):
 def test_table_orders_follow_the_rows():
     cells = [16, 24, 32, 48]
     cd = {n: 1.34 + 5.0 / n**2 for n in cells}
-    out = convergence.table({n: _result(n, cd[n]) for n in cells})
+    out = study.table({n: _result(n, cd[n]) for n in cells})
     assert [r["cells_per_d"] for r in out["rows"]] == cells
     assert [o["cells"] for o in out["orders"]] == [[16, 24, 32], [24, 32, 48]]
     for o in out["orders"]:

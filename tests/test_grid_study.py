@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from experiments import grid_study
+from experiments.validation import grid
 
 
 def test_grid_study_writes_resumes_and_refuses(tmp_path, monkeypatch, capsys):
@@ -42,7 +43,7 @@ def test_convergence_orders_and_extrapolates_each_group():
             rows.append({"cells_per_d": n, "mask_width": 1.0, "eps": eps,
                          "immersion": "bdim", "cd": {"main": main, "all": main}})
     rows.append({"cells_per_d": 24, "mask_width": 0.5, "eps": 0.0, "cd": {"main": 1}})
-    out = grid_study.convergence(rows)
+    out = grid.convergence(rows)
     assert {(c["eps"], c["body"]) for c in out} == {
         (0.0, "main"), (0.0, "all"), (5.0, "main"), (5.0, "all")}
     smooth = next(c for c in out if c["eps"] == 0.0 and c["body"] == "main")
@@ -50,3 +51,4 @@ def test_convergence_orders_and_extrapolates_each_group():
     assert smooth["extrapolated"] == pytest.approx(2.0, abs=1e-9)
     jumpy = next(c for c in out if c["eps"] == 5.0 and c["body"] == "main")
     assert jumpy["extrapolated"] is None
+

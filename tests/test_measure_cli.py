@@ -16,15 +16,16 @@ from experiments import (
     bench_td3,
     benchmark,
     force_split,
-    lilypad_compare,
     momentum_balance,
 )
+from experiments.validation import force_split as split
+from experiments.validation import lilypad, momentum
 
 #: module -> the functions that compute (any call is a failure here).
 EXPENSIVE = {
-    "momentum_balance": [(momentum_balance, "measure")],
-    "force_split": [(force_split, "measure")],
-    "lilypad_compare": [(lilypad_compare, "measure")],
+    "momentum_balance": [(momentum, "measure")],
+    "force_split": [(split, "measure")],
+    "lilypad_compare": [(lilypad, "measure")],
     "benchmark": [
         (benchmark, "bench_solver"),
         (benchmark, "bench_env"),
@@ -244,23 +245,23 @@ def test_the_convention_flags(module, sub):
 
 def test_momentum_balance_default_dt_follows_the_resolution():
     parse = momentum_balance.build_parser().parse_args
-    config, _, _ = momentum_balance.check(parse([]))
+    config, _, _ = momentum.check(parse([]))
     assert config.dt == 0.0075 and config.cells_per_d == 24
-    config, _, n = momentum_balance.check(parse(["--cells-per-d", "32"]))
+    config, _, n = momentum.check(parse(["--cells-per-d", "32"]))
     # 0.0075 * 24 / 32 = 0.005625 is above 0.8 of the limit at |eps| <= 5,
     # 0.8 / (5 * 32 + 4 * 32^2 / 500) = 0.004758: that, rounded down to 3 digits
     assert config.dt == pytest.approx(0.00475)
     assert n == round(5.0 / config.dt)
     # a rate above the preset's max_rotation lowers the stability limit below 0.0075
-    config, _, _ = momentum_balance.check(parse(["--eps1", "-7", "--eps2", "7"]))
+    config, _, _ = momentum.check(parse(["--eps1", "-7", "--eps2", "7"]))
     assert config.max_rotation == 7.0 and config.dt < config.max_stable_dt < 0.0075
-    config, _, _ = momentum_balance.check(parse(["--dt", "0.005", "--re", "200"]))
+    config, _, _ = momentum.check(parse(["--dt", "0.005", "--re", "200"]))
     assert config.dt == 0.005 and config.re == 200.0
 
 
 def test_force_split_windows_and_resolutions():
     parse = force_split.build_parser().parse_args
-    points = force_split.plan(parse(["--cells-per-d", "8,12", "--t-end", "1"]))
+    points = split.plan(parse(["--cells-per-d", "8,12", "--t-end", "1"]))
     assert [p["cells_per_d"] for p in points] == [8, 12]
     for p in points:
         # the default window: the last ceil(steps / 2) steps, as before the option
@@ -268,7 +269,7 @@ def test_force_split_windows_and_resolutions():
         assert p["config"].dt == pytest.approx(0.9 * p["config"].max_stable_dt)
         assert (p["config"].length, p["config"].height) == (8.0, 4.0)
         assert p["config"].re == 100.0
-    points = force_split.plan(
+    points = split.plan(
         parse(
             [
                 "--cells-per-d",

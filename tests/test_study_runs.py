@@ -20,6 +20,8 @@ from runhelp import forbid, manifest
 from agents import runfolder
 from agents.settings import SettingsError
 from experiments import convergence, grid_study, simulate, static_sweep
+from experiments.validation import grid, simulation, sweep
+from jaxflow import static
 
 FLOW = ["--preset", "published_code", "--cells-per-d", "8", "--domain", "8x4"]
 SIMULATE = [*FLOW, "--no-progress"]
@@ -53,7 +55,7 @@ def no_compute(monkeypatch):
     forbid(
         monkeypatch,
         [(wake, "developed_wake"), (wake, "run_from_rest"),
-         (static_sweep, "make_batch_runner"), (grid_study, "measure")],
+         (static, "make_batch_runner"), (grid, "measure")],
         Computed,
         "the command computed before refusing",
     )
@@ -133,10 +135,10 @@ def test_simulate_from_the_developed_wake(tmp_path):
 
 def test_simulate_run_refuses_what_is_not_its_settings():
     with pytest.raises(SettingsError, match="must be a SimulateSettings, got dict"):
-        simulate.run({"preset": "paper"})
+        simulation.run({"preset": "paper"})
     with pytest.raises(SettingsError, match="single must be True or False"):
-        simulate.SimulateSettings(single="yes")
-    s = simulate.SimulateSettings(re=np.float32(100.0), cells_per_d=np.int64(8))
+        simulation.SimulateSettings(single="yes")
+    s = simulation.SimulateSettings(re=np.float32(100.0), cells_per_d=np.int64(8))
     assert s.re == 100.0 and isinstance(s.cells_per_d, int)
 
 
@@ -149,11 +151,11 @@ def test_the_sweeps_flow_is_the_learning_commands_flow():
         args = static_sweep.build_parser().parse_args(
             ["--preset", "published_code", "--cells-per-d", str(cells)]
         )
-        sweep = static_sweep.build_settings(args).flow_config()
+        swept = sweep.build_settings(args).flow_config()
         learn = Settings(preset="published_code", cells_per_d=cells).flow_config()
-        assert sweep.to_dict() == learn.to_dict(), cells
-        assert sweep.dt <= 0.8 * sweep.max_stable_dt or cells == 24
-    assert sweep.dt == pytest.approx(0.12 / 26)  # 32 cells per D
+        assert swept.to_dict() == learn.to_dict(), cells
+        assert swept.dt <= 0.8 * swept.max_stable_dt or cells == 24
+    assert swept.dt == pytest.approx(0.12 / 26)  # 32 cells per D
 
 
 # -- static_sweep ----------------------------------------------------------------------
@@ -224,8 +226,8 @@ def test_sweep_refuses_folders_and_outputs_first(
 
 def test_sweep_default_folder_is_runs_sweep_preset():
     args = static_sweep.build_parser().parse_args(SWEEP)
-    settings = static_sweep.build_settings(args)
-    assert static_sweep.default_dir(args, settings) == pathlib.Path(
+    settings = sweep.build_settings(args)
+    assert sweep.default_dir(args, settings) == pathlib.Path(
         "runs/sweep-published_code"
     )
 
@@ -332,7 +334,7 @@ def test_convergence_resumes_per_resolution(
 ):
     folder, whole = finished_convergence
     stopped = tmp_path / "stopped"
-    real = simulate.run
+    real = simulation.run
     calls = []
 
     def killed_after_one(settings, **kwargs):
@@ -341,17 +343,17 @@ def test_convergence_resumes_per_resolution(
             raise KeyboardInterrupt
         return real(settings, **kwargs)
 
-    monkeypatch.setattr(simulate, "run", killed_after_one)
+    monkeypatch.setattr(simulation, "run", killed_after_one)
     with pytest.raises(KeyboardInterrupt):
         convergence.main(CONVERGENCE + ["--run-dir", str(stopped)])
     state = manifest(stopped)["state"]
     assert (state["status"], state["done"], state["files"]) == (
         "failed", 1, ["n8.json"])
     calls.clear()
-    monkeypatch.setattr(simulate, "run", real)
+    monkeypatch.setattr(simulation, "run", real)
     counted = []
     monkeypatch.setattr(
-        simulate, "run", lambda s, **k: counted.append(s.cells_per_d) or real(s, **k)
+        simulation, "run", lambda s, **k: counted.append(s.cells_per_d) or real(s, **k)
     )
     out = convergence.main(["--resume", str(stopped)])
     assert counted == [10]  # the 8-cell run was not redone
@@ -418,7 +420,7 @@ def test_grid_study_refuses_before_computing(
 def test_grid_study_resumes_per_point(finished_grid, tmp_path, monkeypatch, capsys):
     folder, whole = finished_grid
     stopped = tmp_path / "stopped"
-    real = grid_study.measure
+    real = grid.measure
     calls = []
 
     def killed_after_one(*args):
@@ -427,13 +429,13 @@ def test_grid_study_resumes_per_point(finished_grid, tmp_path, monkeypatch, caps
             raise KeyboardInterrupt
         return real(*args)
 
-    monkeypatch.setattr(grid_study, "measure", killed_after_one)
+    monkeypatch.setattr(grid, "measure", killed_after_one)
     with pytest.raises(KeyboardInterrupt):
         grid_study.main(GRID + ["--run-dir", str(stopped)])
     assert manifest(stopped)["state"]["done"] == 1
     calls.clear()
     monkeypatch.setattr(
-        grid_study, "measure", lambda *a: calls.append(a[2]) or real(*a)
+        grid, "measure", lambda *a: calls.append(a[2]) or real(*a)
     )
     table = grid_study.main(["--resume", str(stopped)])
     assert calls == [5.0]

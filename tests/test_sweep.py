@@ -6,7 +6,9 @@ import json
 import numpy as np
 import pytest
 
+from agents.settings import SettingsError
 from experiments import static_sweep
+from experiments.validation import static_map, sweep, sweep_table
 
 ARGS = [
     "--preset",
@@ -68,7 +70,7 @@ def test_resumed_sweep_gives_the_same_table(tmp_path, cache, monkeypatch):
         assert key in manifest, key
 
     resumed = tmp_path / "resumed"
-    real_append = static_sweep.append_rows
+    real_append = sweep_table.append_rows
     calls = []
 
     def killed_after_first_batch(path, rows, fields):
@@ -77,14 +79,14 @@ def test_resumed_sweep_gives_the_same_table(tmp_path, cache, monkeypatch):
         calls.append(1)
         real_append(path, rows, fields)
 
-    monkeypatch.setattr(static_sweep, "append_rows", killed_after_first_batch)
+    monkeypatch.setattr(sweep_table, "append_rows", killed_after_first_batch)
     with pytest.raises(KeyboardInterrupt):
         static_sweep.main(ARGS + ["--run-dir", str(resumed)])
     assert table(resumed / "table.csv").shape == (4, 12)
     state = json.loads((resumed / "config.json").read_text())["state"]
     assert (state["status"], state["done"], state["files"]) == (
         "failed", 4, ["table.csv"])
-    monkeypatch.setattr(static_sweep, "append_rows", real_append)
+    monkeypatch.setattr(sweep_table, "append_rows", real_append)
     # only --resume: the stored options
     again = static_sweep.main(["--resume", str(resumed), "--no-progress"])
     assert again["points_this_run"] == 5  # the finished four were not redone
@@ -107,7 +109,7 @@ def test_summary_from_a_known_table():
                     "cl_mean": 0.0,
                 }
             )
-    s = static_sweep.summarise(rows, 5.0)
+    s = static_map.summarise(rows, 5.0)
     assert s["cd0"] == pytest.approx(1.5)
     assert s["best"]["eps1"] == -5.0 and s["best"]["eps2"] == 5.0
     assert s["best"]["cd"] == pytest.approx(0.5)
@@ -118,7 +120,7 @@ def test_summary_from_a_known_table():
 
 
 def test_a_zoomed_grid_spans_its_ranges_and_has_no_cd0():
-    pts = static_sweep.grid_points(3, 5.0, (-5.0, -4.0), (4.0, 5.0))
+    pts = sweep.grid_points(3, 5.0, (-5.0, -4.0), (4.0, 5.0))
     assert pts.shape == (9, 2)
     assert sorted(set(pts[:, 0])) == [-5.0, -4.5, -4.0]
     assert sorted(set(pts[:, 1])) == [4.0, 4.5, 5.0]
@@ -126,16 +128,16 @@ def test_a_zoomed_grid_spans_its_ranges_and_has_no_cd0():
         {"eps1": a, "eps2": b, "cd_mean": 1.0 + a - b, "cl_mean": 0.0}
         for a, b in pts
     ]
-    s = static_sweep.summarise(rows, 5.0)
+    s = static_map.summarise(rows, 5.0)
     # no eps = 0 in the grid: no Cd0 and no eta, but the best point is found
     assert s["cd0"] is None and s["eta_max"] is None
     assert (s["best"]["eps1"], s["best"]["eps2"]) == (-5.0, 5.0)
-    with pytest.raises(static_sweep.SettingsError, match="eps1_range"):
-        static_sweep.SweepSettings(n=3, eps1_range=(-6.0, -4.0))
-    with pytest.raises(static_sweep.SettingsError, match=">= 2 on a zoomed"):
-        static_sweep.SweepSettings(n=1, eps2_range=(4.0, 5.0))
+    with pytest.raises(SettingsError, match="eps1_range"):
+        sweep.SweepSettings(n=3, eps1_range=(-6.0, -4.0))
+    with pytest.raises(SettingsError, match=">= 2 on a zoomed"):
+        sweep.SweepSettings(n=1, eps2_range=(4.0, 5.0))
     # an even n is fine when zoomed (the odd rule keeps eps = 0 on a full grid)
-    assert len(static_sweep.SweepSettings(n=2, eps2_range=(4.0, 5.0)).points()) == 4
+    assert len(sweep.SweepSettings(n=2, eps2_range=(4.0, 5.0)).points()) == 4
 
 def test_a_used_folder_is_refused_and_another_configuration_is_not_resumed(
     tmp_path, cache, capsys
@@ -153,16 +155,6 @@ def test_a_used_folder_is_refused_and_another_configuration_is_not_resumed(
     assert (tmp_path / "s" / "table.csv").read_bytes() == before
 
 
-def test_same_flow_tolerates_fields_added_at_their_defaults():
-    from jaxflow.config import paper
-
-    current = paper().to_dict()
-    older = {k: v for k, v in paper().to_dict().items() if k != "projections"}
-    assert static_sweep.same_flow(older, current)
-    assert not static_sweep.same_flow({**older, "projections": 1}, current)
-    assert not static_sweep.same_flow({**current, "re": 400.0}, current)
-
-
 def test_the_sweep_is_the_reference_of_the_same_flow(tmp_path, cache):
     """``flow_reference.sweep_reference`` reads the folder: its manifest's ``flow`` and
     the summary."""
@@ -171,7 +163,7 @@ def test_the_sweep_is_the_reference_of_the_same_flow(tmp_path, cache):
     folder = tmp_path / "s"
     summary = static_sweep.main(ARGS + ["--run-dir", str(folder), "--n", "1"])
     args = static_sweep.build_parser().parse_args(ARGS + ["--n", "1"])
-    flow = static_sweep.build_settings(args).flow_config()
+    flow = sweep.build_settings(args).flow_config()
     ref = sweep_reference(flow, folder)
     assert ref["cd0"] == pytest.approx(summary["cd0"])
     with pytest.raises(ValueError, match="flow differs"):
