@@ -7,6 +7,7 @@ import pytest
 
 from experiments import grid_study
 from experiments.validation import grid
+from jaxflow.config import paper
 
 
 def test_grid_study_writes_resumes_and_refuses(tmp_path, monkeypatch, capsys):
@@ -52,3 +53,12 @@ def test_convergence_orders_and_extrapolates_each_group():
     jumpy = next(c for c in out if c["eps"] == 5.0 and c["body"] == "main")
     assert jumpy["extrapolated"] is None
 
+
+def test_the_time_step_stays_below_the_stability_limit():
+    """At Re 100 the paper's 0.0075 D/U at 24 cells per D is above the limit (the
+    viscous number): 0.8 of the limit instead."""
+    assert grid.time_step(paper, {"cells_per_d": 24}) == 0.0075
+    limit = paper(cells_per_d=24, re=100.0, dt=1e-9).max_stable_dt
+    assert limit < 0.0075
+    dt = grid.time_step(paper, {"cells_per_d": 24, "re": 100.0})
+    assert dt == round(0.8 * limit, 6)

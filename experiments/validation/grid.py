@@ -29,8 +29,8 @@ from experiments import cli
 from jaxflow import diagnostics, files, paper, static, validate
 from jaxflow import wake as wakes
 from jaxflow.bodies import BandOverlapWarning
+from jaxflow.config import DT_SAFETY, FlowConfig
 from jaxflow.config import PRESETS as FLOWS
-from jaxflow.config import FlowConfig
 from jaxflow.solver import Forces, check_finite, make_rollout
 
 TABLE = "grid_study.json"
@@ -94,7 +94,7 @@ def time_step(make, changes: dict) -> float:
     the stability limit where that is above it (a higher Re)."""
     dt = FlowConfig.dt * FlowConfig.cells_per_d / changes["cells_per_d"]
     limit = make(**changes, dt=1e-9).max_stable_dt
-    return dt if dt <= limit else round(cli.DT_SAFETY * limit, 6)
+    return dt if dt <= limit else round(DT_SAFETY * limit, 6)
 
 
 def measure(config, wake, eps, n_settle, n_average):
