@@ -21,13 +21,13 @@ from runhelp import COARSE_TASK, wake_cache
 
 from agents import checkpoint
 from agents.settings import SettingsError
-from experiments import drag_reduction, kalman_ablation, power_gain, static_sweep
+from experiments import drag_reduction, kalman_ablation, power_gain
 from experiments.flowrl import training
 from experiments.flowrl.experiment import Experiment
 from experiments.flowrl.progress import ProgressBar
 from experiments.flowrl.reference import REFERENCE_POINTS, STATIC_SOURCE
 from experiments.flowrl.settings import CHUNK_BUDGET_S, STEP_COST_S, Settings
-from jaxflow import brinkman
+from jaxflow import brinkman, static
 from jaxflow.bodies import BandOverlapWarning
 from jaxflow.wake import developed_wake
 
@@ -390,7 +390,7 @@ def test_kalman_ablation_runs_the_three_cases(cache, tmp_path, capsys, monkeypat
 
 
     monkeypatch.setattr(training, "Experiment", computed)
-    monkeypatch.setattr(static_sweep, "make_batch_runner", computed)
+    monkeypatch.setattr(static, "make_batch_runner", computed)
     assert kalman_ablation.main(["--resume", str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert printed.count("the run is finished") == 3 and "| III |" in printed
@@ -440,7 +440,7 @@ def test_a_newcomers_run_without_a_sweep_measures_its_own_reference(
         cells_per_d=8, t_start=1.0, t_end=2.0, t_settle=0.75, batch_size=8
     ).flow_config()
     n_settle, n_average = (int(round(t / flow.dt)) for t in (5.0, 10.0))
-    direct = static_sweep.make_batch_runner(flow, n_settle, n_average, 400)
+    direct = static.make_batch_runner(flow, n_settle, n_average, 400)
     wake = developed_wake(flow, 1.0, progress=False)
     for rotation, value in (([0, 0, 0], ref["cd0"]), ([0, -5, 5], ref["cd_star"])):
         cd = direct(wake, np.array([rotation], float))["cd_mean"][0]

@@ -17,11 +17,12 @@ import jaxflow.envs.cylinders
 import jaxflow.wake
 from agents import checkpoint, runfolder
 from agents.settings import SettingsError
-from experiments import drag_reduction, kalman_ablation, power_gain, static_sweep
+from experiments import drag_reduction, kalman_ablation, power_gain
 from experiments.flowrl import options, training
 from experiments.flowrl.experiment import Experiment
 from experiments.flowrl.records import EVAL_METRICS, read_metrics
 from experiments.flowrl.settings import Settings
+from jaxflow import static
 
 SMALL = [
     *COARSE_TASK,
@@ -75,7 +76,7 @@ def no_compute(monkeypatch):
             (agents.trainer, "make_trainer"),
             (jaxflow.wake, "developed_wake"),
             (jaxflow.envs.cylinders, "make_cylinder_env"),
-            (static_sweep, "make_batch_runner"),
+            (static, "make_batch_runner"),
         ],
     )
 
