@@ -145,7 +145,7 @@ def body_pieces(cfg, state, n: int) -> dict:
     import jax.numpy as jnp
 
     from jaxflow.brinkman import make_penalisation, penalise, pressure_force
-    from jaxflow.solver import _fix_boundaries
+    from jaxflow.solver import fix_boundaries
 
     dtype = jnp.float32 if cfg.dtype == "float32" else jnp.float64
     pen = make_penalisation(
@@ -154,7 +154,7 @@ def body_pieces(cfg, state, n: int) -> dict:
     rot = jnp.asarray([0.0, -2.5, 2.5][: len(cfg.bodies)], dtype)
 
     def blend(uv):
-        u, v, _ = penalise(pen, _fix_boundaries(uv[0], cfg.u_in), uv[1], rot)
+        u, v, _ = penalise(pen, fix_boundaries(uv[0], cfg.u_in), uv[1], rot)
         return u, v
 
     def force(p):
@@ -174,7 +174,7 @@ def solve_pieces(nx: int, ny: int, h: float, n: int) -> dict:
     from jaxflow import pressure
 
     solve = pressure.make_neumann_solver(nx, ny, h, jnp.float32)
-    coeffs = pressure._neumann_coefficients(nx, ny, h, jnp.float32)
+    coeffs = pressure.neumann_coefficients(nx, ny, h, jnp.float32)
 
     def fft_pair(r):
         return jnp.fft.irfft2(0.5 * jnp.fft.rfft2(r), s=(nx, ny))

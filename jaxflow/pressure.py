@@ -65,7 +65,10 @@ def spectral_map(coeffs, a):
     return g * (jnp.real(big_a * a + big_b * b) - 1j * jnp.real(big_c * a + big_d * b))
 
 
-def _neumann_coefficients(n1, n2, h, dtype):
+def neumann_coefficients(n1, n2, h, dtype):
+    """The five complex arrays :func:`spectral_map` takes for an ``n1 x n2`` grid of
+    spacing ``h``: Makhoul's 2-D DCT twiddles times the Neumann Laplacian's inverse
+    eigenvalues (the constant mode set to zero)."""
     m = n2 // 2 + 1
     k1 = np.arange(n1)[:, None]
     k2 = np.arange(m)[None, :]
@@ -108,7 +111,7 @@ def make_neumann_solver(nx: int, ny: int, h: float, dtype=jnp.float32):
     """
     if nx % 2 or ny % 2:
         raise ValueError(f"the fast Neumann solve needs even nx, ny; got {nx} x {ny}")
-    coeffs = _neumann_coefficients(nx, ny, h, dtype)
+    coeffs = neumann_coefficients(nx, ny, h, dtype)
 
     def solve(rhs):
         spec = spectral_map(coeffs, jnp.fft.rfft2(reorder(rhs)))

@@ -72,9 +72,10 @@ def _dtype(config: FlowConfig):
     return jnp.float64 if config.dtype == "float64" else jnp.float32
 
 
-def _fix_boundaries(u, u_in):
-    # Inflow is Dirichlet; the outflow flux is corrected to the inflow flux so that the
-    # total divergence is zero and the Neumann pressure problem is solvable.
+def fix_boundaries(u, u_in):
+    """``u`` with its inflow faces (index 0 along x) set to ``u_in`` (Dirichlet) and
+    its outflow faces' flux corrected to the inflow's, so that the total divergence is
+    zero and the Neumann pressure problem is solvable."""
     u = u.at[0].set(u_in)
     return u.at[-1].add(u_in - jnp.mean(u[-1]))
 
@@ -140,7 +141,7 @@ def make_step(
     n_bodies = len(config.bodies)
 
     def stage(u, v, rotation, projected=True):
-        u = _fix_boundaries(u, config.u_in)
+        u = fix_boundaries(u, config.u_in)
         u, v, removed = penalise(pen, u, v, rotation, force_split)
         if not projected:
             return u, v, None, removed
