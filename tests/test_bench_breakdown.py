@@ -8,7 +8,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import bench_breakdown, benchmark
+from experiments import benchmark
+from experiments.bench import breakdown
 
 TINY = ["--cells-per-d", "8", "--domain", "8x4", "--steps", "4", "--repeats", "2"]
 
@@ -19,8 +20,8 @@ def test_tiny_breakdown_writes_every_part(tmp_path, capsys):
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     assert result["grid"] == [64, 32]
     assert result["step_ms"] > 0 and result["bare_solve_ms"] > 0
-    assert set(result["parts_ms"]) == set(bench_breakdown.PARTS)
-    assert set(result["solve_ms"]) == set(bench_breakdown.SOLVE_PIECES)
+    assert set(result["parts_ms"]) == set(breakdown.PARTS)
+    assert set(result["solve_ms"]) == set(breakdown.SOLVE_PIECES)
     assert all(v > 0 for v in result["solve_ms"].values())
     assert all(math.isfinite(v) for v in result["parts_ms"].values())
     assert result["kernels"].get("fft") == 4  # two solves: rfft2 and irfft2 each
@@ -36,7 +37,7 @@ def test_repeatability_counts_a_changing_call():
     def drifting():
         return jnp.asarray([float(next(calls))])
 
-    r = bench_breakdown.repeatability(drifting, (), 4)
+    r = breakdown.repeatability(drifting, (), 4)
     assert r == {"calls": 4, "differing": 3, "max_abs_difference": 3.0}
-    r = bench_breakdown.repeatability(lambda: np.ones(3), (), 5)
+    r = breakdown.repeatability(lambda: np.ones(3), (), 5)
     assert r["differing"] == 0 and r["max_abs_difference"] == 0.0

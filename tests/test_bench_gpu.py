@@ -1,4 +1,4 @@
-"""``experiments.bench_gpu`` on the CPU: the reduced path runs on a tiny grid, the
+"""``experiments.bench.gpu`` on the CPU: the reduced path runs on a tiny grid, the
 defaults follow the device, bad values are one line, big batches are skipped."""
 
 import argparse
@@ -9,7 +9,7 @@ import jax
 import pytest
 
 from agents.settings import SettingsError
-from experiments import bench_gpu
+from experiments.bench import gpu
 
 #: A 64 x 32 grid and a job of 2 x 50 actions whose updates start in episode 1.
 TINY = ["--cells-per-d", "8", "--domain", "8x4", "--steps", "4", "--repeats", "2"]
@@ -24,7 +24,7 @@ cpu_only = pytest.mark.skipif(
 
 
 def parse(argv):
-    return bench_gpu.add_arguments(argparse.ArgumentParser()).parse_args(argv)
+    return gpu.add_arguments(argparse.ArgumentParser()).parse_args(argv)
 
 
 def positive(x) -> bool:
@@ -34,7 +34,7 @@ def positive(x) -> bool:
 @cpu_only
 def test_the_cpu_path_measures_every_batch_and_the_job(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("JAXFLOW_CACHE", str(tmp_path / "cache"))
-    result = bench_gpu.run(parse([*TINY, "--batches", "1,2", *TINY_JOB]))
+    result = gpu.run(parse([*TINY, "--batches", "1,2", *TINY_JOB]))
     out = capsys.readouterr().out
     assert out.splitlines()[0].startswith("no GPU found (jax's backend is cpu)")
     assert result["backend"] == "cpu" and result["gpu"] is False
@@ -63,30 +63,30 @@ def test_the_cpu_path_measures_every_batch_and_the_job(tmp_path, monkeypatch, ca
 
 def test_the_defaults_follow_the_device():
     args = parse([])
-    values, reduced = bench_gpu.resolve(args, "gpu")
-    assert values == bench_gpu.GPU_DEFAULTS and reduced == {}
-    values, reduced = bench_gpu.resolve(args, "cpu")
-    assert values == bench_gpu.CPU_DEFAULTS
+    values, reduced = gpu.resolve(args, "gpu")
+    assert values == gpu.GPU_DEFAULTS and reduced == {}
+    values, reduced = gpu.resolve(args, "cpu")
+    assert values == gpu.CPU_DEFAULTS
     assert reduced["batches"] == {"cpu": [1, 8], "gpu": [1, 8, 64, 256]}
-    assert set(reduced) == set(bench_gpu.GPU_DEFAULTS)
+    assert set(reduced) == set(gpu.GPU_DEFAULTS)
     # typed values are kept, on either device, and are no reduction
     args = parse(["--batches", "4", "--t-end", "130", "--batch", "512"])
-    values, reduced = bench_gpu.resolve(args, "cpu")
+    values, reduced = gpu.resolve(args, "cpu")
     assert values["batches"] == (4,) and values["t_end"] == 130.0
     assert values["batch"] == 512 and set(reduced) == {"seeds_list", "steps"}
 
 
 @cpu_only
 def test_the_plan_times_the_first_episode_after_the_compiling_ones():
-    plan = bench_gpu.check(parse([]))  # the CPU defaults: 50 actions, batch 32
+    plan = gpu.check(parse([]))  # the CPU defaults: 50 actions, batch 32
     assert plan["backend"] == "cpu" and plan["gpu"] is False
     assert plan["values"]["episodes"] == 2 and plan["first_update_episode"] == 1
     # the paper's episode: 417 actions, batch 512, updates (and their compile) in
     # episode 2, so episode 3 is the first one timed
-    plan = bench_gpu.check(parse(["--t-end", "130", "--batch", "512"]))
+    plan = gpu.check(parse(["--t-end", "130", "--batch", "512"]))
     assert plan["values"]["episodes"] == 3 and plan["first_update_episode"] == 2
     assert "t_end" not in plan["reduced"] and "batches" in plan["reduced"]
-    plan = bench_gpu.check(parse(["--only", "episodes"]))
+    plan = gpu.check(parse(["--only", "episodes"]))
     assert set(plan["reduced"]) == {"seeds_list", "t_end", "batch"}
 
 
@@ -111,19 +111,19 @@ def test_bad_values_are_one_line_before_anything_compiles(argv, message, monkeyp
     def compiled(*_):
         raise AssertionError("compiled before the values were checked")
 
-    monkeypatch.setattr(bench_gpu, "memory_probe", compiled)
+    monkeypatch.setattr(gpu, "memory_probe", compiled)
     with pytest.raises(SettingsError) as err:
-        bench_gpu.run(parse(["--cells-per-d", "8", "--domain", "8x4", *argv]))
+        gpu.run(parse(["--cells-per-d", "8", "--domain", "8x4", *argv]))
     assert message in str(err.value) and "\n" not in str(err.value)
 
 
 @cpu_only
 def test_a_batch_too_big_for_the_device_is_skipped(monkeypatch):
     # one flow needs 1 MB; the device has 2 MB, of which 80 % may be used
-    monkeypatch.setattr(bench_gpu, "flow_bytes", lambda *_: (10**6, "a test's"))
-    monkeypatch.setattr(bench_gpu, "device_memory", lambda _: (2 * 10**6, "a test's"))
+    monkeypatch.setattr(gpu, "flow_bytes", lambda *_: (10**6, "a test's"))
+    monkeypatch.setattr(gpu, "device_memory", lambda _: (2 * 10**6, "a test's"))
     args = parse([*TINY, "--batches", "1,2,64", "--only", "cell-steps"])
-    result = bench_gpu.run(args)
+    result = gpu.run(args)
     assert result["episodes"] == [] and result["memory"]["free_bytes"] == 2 * 10**6
     assert positive(result["one_flow"]["ns_per_cell_step"])
     ok, *skipped = result["batches"]

@@ -5,7 +5,8 @@ import json
 
 import pytest
 
-from experiments import bench_peers, benchmark
+from experiments import benchmark
+from experiments.bench import peers
 
 ROW_KEYS = {"peer", "variant", "status", "ns_per_cell_step", "pressure_solves_per_step"}
 
@@ -13,14 +14,14 @@ ROW_KEYS = {"peer", "variant", "status", "ns_per_cell_step", "pressure_solves_pe
 @pytest.fixture
 def without_peers(monkeypatch):
     """jax-cfd and PhiFlow missing, whatever this venv holds."""
-    monkeypatch.setitem(bench_peers.PEERS, "jax-cfd", "no_such_module_jax_cfd")
-    monkeypatch.setitem(bench_peers.PEERS, "phiflow", "no_such_module_phi")
+    monkeypatch.setitem(peers.PEERS, "jax-cfd", "no_such_module_jax_cfd")
+    monkeypatch.setitem(peers.PEERS, "phiflow", "no_such_module_phi")
 
 
 def test_missing_peer_is_skipped(without_peers):
-    assert "not installed" in bench_peers.missing("jax-cfd")
-    assert bench_peers.missing("jaxflow") is None
-    (r,) = bench_peers.run_peer("phiflow", None)  # nothing is started
+    assert "not installed" in peers.missing("jax-cfd")
+    assert peers.missing("jaxflow") is None
+    (r,) = peers.run_peer("phiflow", None)  # nothing is started
     assert r["status"] == "skipped" and "no_such_module_phi" in r["reason"]
     assert ROW_KEYS <= r.keys() and r["ns_per_cell_step"] is None
 
@@ -39,7 +40,7 @@ def test_tiny_run_writes_rows(without_peers, tmp_path, capsys):
         assert r["peer"] in ("jaxflow", "jax-cfd", "phiflow")
     ours, lagged, cfd, phi = rows
     assert ours["status"] == lagged["status"] == "ok"
-    assert (ours["peer"], ours["variant"]) == bench_peers.BASELINE
+    assert (ours["peer"], ours["variant"]) == peers.BASELINE
     assert ours["grid"] == [64, 32] and ours["dtype"] == "float32"
     assert ours["pressure_solves_per_step"] == 2
     assert lagged["pressure_solves_per_step"] == 1
@@ -58,7 +59,7 @@ def test_bad_options_are_refused_before_any_peer_runs(tmp_path, monkeypatch, cap
     def no_peer(*_):
         raise AssertionError("a peer ran")
 
-    monkeypatch.setattr(bench_peers, "run_peer", no_peer)
+    monkeypatch.setattr(peers, "run_peer", no_peer)
     for argv, message in (
         (["--json", str(tmp_path)], "is a directory"),
         (["--cells-per-d", "8", "--domain", "2x1"], "does not fit"),

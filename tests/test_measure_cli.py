@@ -13,11 +13,20 @@ import pytest
 from runhelp import forbid
 
 from experiments import (
-    bench_td3,
     benchmark,
     force_split,
     lilypad_compare,
     momentum_balance,
+)
+from experiments.bench import (
+    breakdown,
+    env,
+    gpu,
+    peers,
+    solver,
+    tank,
+    td3,
+    train,
 )
 
 #: module -> the functions that compute (any call is a failure here).
@@ -26,16 +35,16 @@ EXPENSIVE = {
     "force_split": [(force_split, "measure")],
     "lilypad_compare": [(lilypad_compare, "measure")],
     "benchmark": [
-        (benchmark, "bench_solver"),
-        (benchmark, "bench_env"),
-        (benchmark, "bench_train"),
-        ("experiments.bench_breakdown", "run"),
-        ("experiments.bench_peers", "run"),
-        ("experiments.bench_gpu", "run"),
-        (bench_td3, "run"),
-        ("experiments.bench_tank", "run"),
+        (solver, "run"),
+        (env, "run"),
+        (train, "run"),
+        (breakdown, "run"),
+        (peers, "run"),
+        (gpu, "run"),
+        (td3, "run"),
+        (tank, "run"),
     ],
-    "bench_td3": [(bench_td3, "run")],
+    "bench_td3": [(td3, "run")],
 }
 
 
@@ -209,7 +218,7 @@ def test_an_unusable_wake_cache_is_refused_before_computing(
 def _parser(module, sub):
     parser = importlib.import_module(f"experiments.{module}").build_parser()
     if sub:
-        return benchmark._chosen(parser, sub[0])
+        return benchmark.subcommand(parser, sub[0])
     return parser
 
 

@@ -572,7 +572,7 @@ def test_bench_tank_checks_before_measuring(tmp_path, monkeypatch, capsys):
     def measured(args):
         raise AssertionError("measured")
 
-    monkeypatch.setattr(bench_tank, "run", measured)
+    monkeypatch.setattr("experiments.bench.tank.run", measured)
     assert "is a directory" in refused(bench_tank.main, ["--json", str(tmp_path)],
                                        capsys)
     assert "must be >= 1" in refused(bench_tank.main, ["--steps", "0"], capsys)

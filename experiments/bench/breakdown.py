@@ -1,4 +1,4 @@
-"""Where the flow step's time goes (issue 19, section 1).
+"""Where the flow step's time goes.
 
     python -m experiments.benchmark breakdown --json runs/bench_breakdown.json
 
@@ -24,11 +24,26 @@ transforms of its HLO) is printed too: on a CPU every kernel is a pass over memo
 
 from __future__ import annotations
 
+import argparse
 import collections
 import re
 import time
 
 import numpy as np
+
+from experiments import cli
+from experiments.bench import common
+from experiments.momentum_balance import flow_config
+from jaxflow import advection, pressure
+from jaxflow.brinkman import make_penalisation, penalise, pressure_force
+from jaxflow.envs.cylinders import PRESETS
+from jaxflow.solver import (
+    fix_boundaries,
+    initial_state,
+    make_rhs,
+    make_rollout,
+    make_step,
+)
 
 #: The parts measured by difference, in the order printed.
 PARTS = ("pressure solves", "advection", "bodies", "rest")
@@ -55,8 +70,6 @@ def _rollout(cfg, n: int, **numerics):
     """``(call, args)``: a compiled ``n``-step rollout of ``cfg``, its flow started."""
     import jax
     import jax.numpy as jnp
-
-    from jaxflow.solver import initial_state, make_rollout
 
     state = initial_state(cfg, perturbation=0.1 if cfg.bodies else 0.0)
     rot = jnp.asarray([0.0, -2.5, 2.5][: len(cfg.bodies)], jnp.float32)
@@ -104,8 +117,6 @@ def kernel_count(cfg) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxflow.solver import initial_state, make_step
-
     state = initial_state(cfg)
     rot = jnp.zeros(len(cfg.bodies), jnp.float32)
     text = jax.jit(make_step(cfg)).lower(state, rot).compile().as_text()
@@ -119,9 +130,6 @@ def kernel_count(cfg) -> dict:
 def rhs_pieces(cfg, state, n: int) -> dict:
     """The right-hand side (advection, diffusion, boundary rows) and the advection
     alone as ``name: (call, args, n)``, each chained ``n`` times."""
-    from jaxflow import advection
-    from jaxflow.solver import make_rhs
-
     rhs = make_rhs(cfg)
 
     def with_rhs(uv):
@@ -143,9 +151,6 @@ def body_pieces(cfg, state, n: int) -> dict:
     """The blend (boundary rows fixed, bodies blended in with the first-moment term)
     and the pressure force as ``name: (call, args, n)``, each chained ``n`` times."""
     import jax.numpy as jnp
-
-    from jaxflow.brinkman import make_penalisation, penalise, pressure_force
-    from jaxflow.solver import fix_boundaries
 
     dtype = jnp.float32 if cfg.dtype == "float32" else jnp.float64
     pen = make_penalisation(
@@ -170,8 +175,6 @@ def solve_pieces(nx: int, ny: int, h: float, n: int) -> dict:
     """The Neumann solve and its pieces as ``name: (call, args, n)``, each chained
     ``n`` times."""
     import jax.numpy as jnp
-
-    from jaxflow import pressure
 
     solve = pressure.make_neumann_solver(nx, ny, h, jnp.float32)
     coeffs = pressure.neumann_coefficients(nx, ny, h, jnp.float32)
@@ -217,14 +220,27 @@ def repeatability(call, args, calls: int) -> dict:
     return {"calls": calls, "differing": differ, "max_abs_difference": worst}
 
 
-def run(args) -> dict:
-    from experiments.benchmark import _flow, bare_poisson, machine
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The flow options, ``--steps``, ``--repeats`` (the interleaved rounds),
+    ``--json``, ``--no-progress``."""
+    cli.add_flow_arguments(parser, presets=PRESETS)
+    common.add_timing_arguments(parser)
+    common.add_output_arguments(parser)
+    return parser
 
-    cfg = _flow(args)
+
+def check(args: argparse.Namespace) -> None:
+    """Refuse a flow the options cannot build (one ``SettingsError`` line)."""
+    flow_config(args.preset, args.cells_per_d, cli.flow_changes(args))
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Time every program in interleaved rounds, print the breakdown; return it."""
+    cfg = flow_config(args.preset, args.cells_per_d, cli.flow_changes(args))
     grid = cfg.grid
     n = args.steps
     t0 = time.perf_counter()
-    bare_solve = bare_poisson(grid.nx, grid.ny)
+    bare_solve = common.bare_poisson(grid.nx, grid.ny)
     rhs = np.random.default_rng(0).normal(size=(grid.nx, grid.ny)).astype(np.float32)
     programs = {"bare solve": (_chain(lambda b: bare_solve(b) + b, 200), (rhs,), 200)}
     for name, numerics in (
@@ -292,7 +308,7 @@ def run(args) -> dict:
             "step <= 3 bare solves (moonshot)": bool(step / bare <= 3),
         },
         "wall_s": time.perf_counter() - t0,
-        "machine": machine(),
+        "machine": common.machine(),
     }
     print(
         f"breakdown, {cfg.name} grid {grid.nx} x {grid.ny}, {cfg.immersion}, "

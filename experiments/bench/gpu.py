@@ -1,4 +1,4 @@
-"""The GPU-ready benchmark (issue 19, part 4): vmapped flows and the main job.
+"""The GPU-ready benchmark: vmapped flows and the main job.
 
     pip install -e '.[gpu]'          (jax's CUDA 12 build; an NVIDIA GPU)
     python -m experiments.benchmark gpu --json runs/bench_gpu.json
@@ -14,10 +14,12 @@ Two measures, on jax's default device (the first one where there are several):
   per second of the whole batch) and as a ratio to the one flow's number. A batch that
   would not fit in the device's memory (its bytes per flow from XLA's memory analysis
   of the batch of one, else an estimate) is reported as skipped, not run.
-* ``episodes``: the main job's episode time (``experiments.flow_control.run``, in a
-  temporary folder, no static reference) for each seed count in ``--seeds-list``,
-  each episode's time the trainer's own ``wall_s`` (acting, storing, the critic
-  updates, the checkpoint and the records). Episode 1 compiles the acting and the
+* ``episodes``: the main job's episode time for each seed count in ``--seeds-list``:
+  its experiment (``experiments.flow_experiment.Experiment``) trained by the
+  trainer's loop (``agents.trainer.train_loop``) in this process, on the device the
+  flows were timed on, without a run folder or a static reference; each episode's
+  time the trainer's own ``wall_s`` (acting, storing, the critic updates), as
+  ``metrics.csv`` records it. Episode 1 compiles the acting and the
   storing, and the critic updates compile in the first episode whose buffer holds a
   batch (episode 2 at the paper's 417 actions and batch 512), so the episode time is
   the mean of the episodes after that one: ``--episodes`` defaults to the fewest
@@ -32,15 +34,22 @@ what was reduced (``reduced``).
 from __future__ import annotations
 
 import argparse
-import pathlib
 import statistics
-import tempfile
 import time
 
 from agents import runfolder
 from agents.settings import SettingsError
+from agents.trainer import train_loop
 from experiments import cli
+from experiments.bench import common
+from experiments.flow_experiment import Experiment
+from experiments.flow_progress import ProgressBar
+from experiments.flow_records import episode_stats
+from experiments.flow_settings import Settings
+from experiments.momentum_balance import flow_config
 from jaxflow import paper
+from jaxflow.envs.cylinders import PRESETS
+from jaxflow.solver import initial_state, make_rollout
 
 #: The options whose defaults depend on the device: on a GPU (or any accelerator)...
 GPU_DEFAULTS = {
@@ -85,10 +94,7 @@ ARRAYS_PER_FLOW = 24
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add this benchmark's options to ``parser`` (for ``experiments.benchmark``)."""
-    from experiments.bench_td3 import add_output_arguments
-    from jaxflow.envs.cylinders import PRESETS
-
+    """Add this benchmark's options to ``parser``."""
     cli.add_flow_arguments(parser, presets=PRESETS)
 
     def default(name):
@@ -169,7 +175,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         default=None,
         help="run one measure (default: both)",
     )
-    add_output_arguments(parser)
+    common.add_output_arguments(parser)
     return parser
 
 
@@ -217,11 +223,9 @@ def _counts(name: str, values, what: str) -> None:
 
 
 def episode_settings(args: argparse.Namespace, values: dict, seeds: int, episodes: int):
-    """The main job's settings (``experiments.flow_control.Settings``) for ``seeds``
+    """The main job's settings (``experiments.flow_settings.Settings``) for ``seeds``
     seeds and ``episodes`` episodes, checked with their flow; one
     :class:`SettingsError` line."""
-    from experiments.flow_settings import Settings
-
     changes = dict(
         preset=args.preset,
         cells_per_d=args.cells_per_d,
@@ -249,15 +253,13 @@ def check(args: argparse.Namespace) -> dict:
     device-dependent options, what a CPU alone reduced, the parts to run."""
     import jax
 
-    from experiments.benchmark import _flow
-
     backend = jax.default_backend()
     values, reduced = resolve(args, backend)
     _counts("batches", values["batches"], "flow")
     _counts("seeds_list", values["seeds_list"], "seed")
     parts = PARTS if args.only is None else (args.only,)
     reduced = {k: v for k, v in reduced.items() if PART_OF[k] in parts}
-    _flow(args)  # a flow the options cannot build is refused here
+    flow(args)  # a flow the options cannot build is refused here
     first_update = None
     if "episodes" in parts:
         values["episodes"], first_update = _episodes(args, values)
@@ -271,6 +273,11 @@ def check(args: argparse.Namespace) -> dict:
         "parts": parts,
         "first_update_episode": first_update,
     }
+
+
+def flow(args: argparse.Namespace):
+    """The flow of the options (one ``SettingsError`` line if they build none)."""
+    return flow_config(args.preset, args.cells_per_d, cli.flow_changes(args))
 
 
 def _episodes(args: argparse.Namespace, values: dict) -> tuple[int, int]:
@@ -421,8 +428,6 @@ def memory_probe(cfg, n: int) -> dict:
     the bytes per flow it shows (:func:`flow_bytes`)."""
     import jax
 
-    from jaxflow.solver import initial_state, make_rollout
-
     state = initial_state(cfg, perturbation=0.1)
     rot = _rotation(cfg, state)
     compiled, compile_s = _compile(
@@ -448,8 +453,6 @@ def time_cell_steps(cfg, n: int, batches, repeats: int, have: int, probe) -> dic
     (``n`` steps per call), printed as measured; a batch whose flows (``probe``'s
     bytes each) do not fit in ``have`` free bytes is skipped."""
     import jax
-
-    from jaxflow.solver import initial_state, make_rollout
 
     cells = cfg.grid.nx * cfg.grid.ny
     state = initial_state(cfg, perturbation=0.1)
@@ -524,13 +527,46 @@ def _time_batch(rollout, state, rot, b: int, n: int, repeats: int, probe) -> dic
 # -- episodes ------------------------------------------------------------------------
 
 
+def train_job(settings: Settings, *, progress: bool) -> tuple[list[float], float]:
+    """The main job of ``settings`` in this process: its experiment trained by the
+    trainer's loop with the run's progress bar, no run folder written (no records,
+    checkpoints, summary or figures) and no static reference measured. Returns each
+    episode's wall time as the trainer measures it and ``metrics.csv`` records it
+    (float32, 7 digits), and the seconds of the whole job (building the experiment,
+    the developed wake from its cache, and the loop). A run the host cannot hold is a
+    ``runfolder.RunError`` before anything is built."""
+    settings.check_memory()
+    t0 = time.perf_counter()
+    exp = Experiment(settings, progress=progress)
+    state = exp.initial_state()
+    bar = ProgressBar(settings, exp, 0, enabled=progress)
+
+    def on_episode(state, result):
+        e, h = result.episode - 1, state["history"]
+        for k, v in episode_stats(result.logs, exp.times, settings.t_late).items():
+            h[k][e] = v
+        h["critic_loss"][e] = result.critic_loss
+        h["wall_s"][e] = result.wall_s
+        bar.episode(h, e)
+
+    state = train_loop(
+        exp.trainer,
+        exp.hp,
+        state,
+        n_episodes=settings.episodes,
+        on_episode=on_episode,
+        on_chunk=bar.chunk,
+        on_phase=bar.phase,
+    )
+    bar.close()
+    total = time.perf_counter() - t0
+    return [float(f"{w:.7g}") for w in state["history"]["wall_s"][:, 0]], total
+
+
 def time_episodes(args, plan: dict, per_flow: int, have: int) -> list[dict]:
     """The main job's episode time for each seed count, printed as measured; a run
     too big for the device skipped."""
     import jax
-
-    from experiments.flow_control import run as train
-    from experiments.flow_records import read_metrics
 
     rows, first_per_seed = [], None
     for seeds in plan["values"]["seeds_list"]:
@@ -548,30 +584,19 @@ def time_episodes(args, plan: dict, per_flow: int, have: int) -> list[dict]:
         }
         reason = _fits(need, have)
         if reason is None:
-            with tempfile.TemporaryDirectory() as tmp:
-                folder = pathlib.Path(tmp) / "run"
-                t0 = time.perf_counter()
-                try:
-                    train(s, folder, progress=not args.no_progress, reference=False)
-                except runfolder.RunError as err:  # the host's memory (Settings.memory)
-                    reason = f"skipped: {str(err).strip().splitlines()[0]}"
-                except jax.errors.JaxRuntimeError as err:
-                    reason = _out_of_memory(err)
-                    if reason is None:
-                        raise
-                else:
-                    total = time.perf_counter() - t0
-                    metrics = read_metrics(folder / "metrics.csv")
+            try:
+                walls, total = train_job(s, progress=not args.no_progress)
+            except runfolder.RunError as err:  # the host's memory (Settings.memory)
+                reason = f"skipped: {str(err).strip().splitlines()[0]}"
+            except jax.errors.JaxRuntimeError as err:
+                reason = _out_of_memory(err)
+                if reason is None:
+                    raise
         if reason is not None:
             row.update(status=reason, episode_s=None)
             print(f"  {seeds:3d} seeds  {reason}")
             rows.append(row)
             continue
-        walls = [
-            r["wall_s"]
-            for r in sorted(metrics, key=lambda r: r["episode"])
-            if r["seed"] == 0
-        ]
         first = plan["first_update_episode"]
         timed = list(range(first + 1, len(walls) + 1))  # 1-based
         episode = statistics.mean(walls[first:])
@@ -643,8 +668,8 @@ def device_info() -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from experiments.benchmark import _flow, machine
-
+    """Check the options (:func:`check`), time the flows and the main job as the plan
+    says, print each as measured; return the numbers."""
     plan = check(args)
     t0 = time.perf_counter()
     values = plan["values"]
@@ -654,7 +679,7 @@ def run(args: argparse.Namespace) -> dict:
         print(f"no GPU found: running on jax's {plan['backend']} backend")
     device = device_info()
     have = device["free_memory_bytes"]
-    cfg = _flow(args).replace(projections=args.projections)
+    cfg = flow(args).replace(projections=args.projections)
     grid = cfg.grid
     cells = grid.nx * grid.ny
     n = values["steps"]
@@ -713,5 +738,5 @@ def run(args: argparse.Namespace) -> dict:
         )
         result["episodes"] = time_episodes(args, plan, per_flow, have)
     result["wall_s"] = time.perf_counter() - t0
-    result["machine"] = machine()
+    result["machine"] = common.machine()
     return result
