@@ -38,6 +38,7 @@ from collections.abc import Callable
 from agents import runfolder
 from agents.settings import SettingsError
 from experiments import cli
+from experiments.gradient.td3 import check_td3, td3_comparison
 from jaxflow import files
 
 COMMAND = "experiments.reproduce"
@@ -588,8 +589,6 @@ def _seconds(x) -> str | None:
 
 
 def gradient_policy_tables(folder: pathlib.Path, parts: list[Part]) -> str:
-    from experiments.gradient_policy import check_td3, td3_comparison
-
     corner = _summary(folder / parts[0].name)["best"]
     mine, theirs = [], []
     for part in parts[1:]:

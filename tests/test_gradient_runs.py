@@ -15,15 +15,15 @@ from runhelp import forbid
 from agents import runfolder
 from agents.settings import SettingsError
 from experiments import gradient_control
-from experiments.gradient_policy import (
+from experiments.gradient import static
+from experiments.gradient.policy import run_policy
+from experiments.gradient.settings import (
     PolicySettings,
     StaticSettings,
-    TD3Run,
     WindowsSettings,
-    run_policy,
-    run_windows,
-    td3_comparison,
 )
+from experiments.gradient.td3 import TD3Run, td3_comparison
+from experiments.gradient.windows import run_windows
 from jaxflow import paper
 
 TINY = ["--cells-per-d", "8", "--t-start", "1"]
@@ -129,7 +129,7 @@ def test_python_api_refuses_a_wrong_type_in_one_line(tmp_path, no_compute):
         run_windows(WindowsSettings(cells_per_d=8, t_start=1.0, t_end=1.37,
                                     windows=(1,), starts=1), 3)
     with pytest.raises(SettingsError, match="StaticSettings"):
-        gradient_control.run_static(PolicySettings(), tmp_path / "b")
+        static.run_static(PolicySettings(), tmp_path / "b")
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
