@@ -1,4 +1,3 @@
-import pathlib
 import re
 import warnings
 
@@ -6,7 +5,7 @@ import numpy as np
 import pytest
 from flows import tiny_three
 
-from jaxflow import wake
+from jaxflow import files, wake
 
 
 def tiny(**kw):
@@ -172,11 +171,10 @@ def test_failed_save_leaves_no_temp_file(clean, tmp_path, monkeypatch):
     path = tmp_path / good.name
     path.write_bytes(good.read_bytes())
 
-    def full_disk(file, *a, **k):
-        pathlib.Path(file).write_bytes(b"half a zip")
+    def full_disk(fd):  # the temporary file is written, its flush to disk fails
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(wake.np, "savez", full_disk)
+    monkeypatch.setattr(files.os, "fsync", full_disk)
     with pytest.raises(OSError, match="No space"):
         wake.save_state(path, state, history=history)
     assert sorted(p.name for p in tmp_path.iterdir()) == [good.name]
