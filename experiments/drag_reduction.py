@@ -38,8 +38,6 @@ from __future__ import annotations
 
 import sys
 
-from agents import runfolder
-from experiments import cli
 from experiments.flowrl import options, report, training
 
 COMMAND = "experiments.drag_reduction"
@@ -52,21 +50,9 @@ def build_parser():
 def main(argv=None) -> int:
     """Parse, check everything checkable (exit 2 with one line on bad input), run,
     print the result."""
-    parser = build_parser()
-    with cli.errors(parser):
-        prep = cli.prepare(
-            parser,
-            argv,
-            COMMAND,
-            build=options.drag_settings,
-            default_dir=lambda a, s: cli.default_run_dir(f"{s.reward}-{s.preset}"),
-            free=options.FREE,
-        )
-        results = training.run_main_job(prep)
-    if runfolder.writes_here():  # several processes: the first one reports
-        report.drag_summary(results)
-        report.stopped(results, prep.settings, parser.prog, prep.path)
-    return 0
+    return training.main_job(
+        build_parser(), argv, COMMAND, options.drag_settings, report.drag_summary
+    )
 
 
 if __name__ == "__main__":

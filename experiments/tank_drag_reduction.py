@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import sys
 
-from agents import runfolder
 from experiments import cli
 from experiments.tank import control, options, report
 
@@ -45,27 +44,15 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    with cli.errors(parser):
-        prep, link, token = options.prepare_tank(
-            parser,
-            argv,
-            COMMAND,
-            build=options.run_settings,
-            default_dir=lambda a, s: cli.default_run_dir(s.name),
-        )
-        try:
-            results = control.execute(
-                prep, link, token=token, progress=not prep.args.no_progress
-            )
-        except options.tank_failures() as err:
-            return options.tank_failure(parser, err, prep.path)
-        if results is None:  # stopped early (stop_after, tests)
-            print(f"stopped; continue with: {parser.prog} --resume {prep.path}")
-            return 0
-        runfolder.write_output_json(prep.args.json, results)
-    report.run_summary(results, prep.settings)
-    return 0
+    return control.tank_command(
+        build_parser(),
+        argv,
+        COMMAND,
+        build=options.run_settings,
+        default_dir=lambda a, s: cli.default_run_dir(s.name),
+        work=control.run_folder,
+        summary=report.run_summary,
+    )
 
 
 if __name__ == "__main__":

@@ -39,21 +39,15 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    with cli.errors(parser):
-        prep, link, token = options.prepare_tank(
-            parser,
-            argv,
-            COMMAND,
-            build=options.study_settings,
-            default_dir=lambda a, s: cli.default_run_dir("tank-study"),
-        )
-        try:
-            results = control.run_study(prep, link, token=token)
-        except options.tank_failures() as err:
-            return options.tank_failure(parser, err, prep.path)
-    report.study_table(results)
-    return 0
+    return control.tank_command(
+        build_parser(),
+        argv,
+        COMMAND,
+        build=options.study_settings,
+        default_dir=lambda a, s: cli.default_run_dir("tank-study"),
+        work=control.run_study,
+        summary=lambda results, settings: report.study_table(results),
+    )
 
 
 if __name__ == "__main__":

@@ -107,7 +107,7 @@ def test_help_shows_defaults_and_the_cfd_presets_are_the_flows():
     from jaxflow.envs.cylinders import PRESETS
 
     assert tc.CFD_PRESETS == PRESETS
-    text = " ".join(tcli._parser().format_help().split())
+    text = " ".join(tcli.build_parser().format_help().split())
     for words in (
         "(default: 40.0)",
         "{paper,published_code}",

@@ -177,9 +177,7 @@ class _FakeFlowEnv:
 
 
 def test_cfd_backend_wraps_the_flow_environment(monkeypatch):
-    from jaxflow.envs import cylinders
-
-    monkeypatch.setattr(cylinders, "make_cylinder_env", _FakeFlowEnv)
+    monkeypatch.setattr(tc, "make_cylinder_env", _FakeFlowEnv)
     facts = tp.TankFacts(tow_s=0.3, still_s=0.1)
     backend = tc.CfdBackend(facts, 0, noise_std=0.0, cells_per_d=8)
     assert backend.eps_max == 5.0

@@ -49,7 +49,7 @@ from agents import checkpoint, runfolder
 from agents.settings import SettingsError, require
 from agents.trainer import host_tree, restore_state, train_loop
 from experiments import cli
-from experiments.flowrl import figures, options
+from experiments.flowrl import figures, options, report
 from experiments.flowrl.experiment import (
     Experiment,
     action_times,
@@ -407,6 +407,27 @@ def _restore(run: runfolder.Run, raw: dict, template: dict) -> dict:
         ) from None
     state["history"].update(missing)
     return state
+
+
+def main_job(parser, argv, command: str, build, summary) -> int:
+    """What ``python -m experiments.drag_reduction`` and ``experiments.power_gain``
+    do: check everything checkable (one ``prog: error:`` line and exit 2 on bad
+    input), prepare the run folder, run (:func:`run_main_job`), then print the
+    results with ``summary`` and how to continue a run that stopped early."""
+    with cli.errors(parser):
+        prep = cli.prepare(
+            parser,
+            argv,
+            command,
+            build=build,
+            default_dir=lambda a, s: cli.default_run_dir(f"{s.reward}-{s.preset}"),
+            free=options.FREE,
+        )
+        results = run_main_job(prep)
+    if runfolder.writes_here():  # several processes: the first one reports
+        summary(results)
+        report.stopped(results, prep.settings, parser.prog, prep.path)
+    return 0
 
 
 def run_main_job(prep: cli.Prepared) -> dict:

@@ -52,6 +52,7 @@ from experiments.flowrl.records import (
     write_metrics,
     write_trace,
 )
+from experiments.tank import options
 from experiments.tank.settings import (
     STUDY_TASKS,
     FigureSettings,
@@ -667,6 +668,15 @@ def study_report(run: runfolder.Run, settings: TankStudySettings) -> dict:
     return results
 
 
+def run_folder(prep: cli.Prepared, link: TankLink | None, *, token=None):
+    """One tank run in the prepared folder (:func:`execute`), its results written as
+    ``--json``; None when it stopped early (``stop_after``)."""
+    results = execute(prep, link, token=token, progress=not prep.args.no_progress)
+    if results is not None:
+        runfolder.write_output_json(prep.args.json, results)
+    return results
+
+
 def run_study(prep: cli.Prepared, link: TankLink, *, token=None):
     """The study in the prepared folder: on a new study the tank is reached and the
     run sized before the folder is made, then :func:`run_tasks`; returns the study's
@@ -676,5 +686,27 @@ def run_study(prep: cli.Prepared, link: TankLink, *, token=None):
         env = connect(link, first, token=token)
         check_fits(first, env.n_actions)
     results = run_tasks(prep, link, token=token, progress=not prep.args.no_progress)
-    runfolder.write_output_json(prep.args.json, results)
+    if results is not None:
+        runfolder.write_output_json(prep.args.json, results)
     return results
+
+
+def tank_command(parser, argv, command: str, *, build, default_dir, work, summary):
+    """What a tank command does: check everything checkable (exit 2 with one line on
+    bad input), prepare the folder, the link and the token
+    (:func:`~experiments.tank.options.prepare_tank`), ``work(prep, link, token=)``,
+    then print its results with ``summary(results, settings)``. A tank that fails
+    is exit 1 with the line that continues the run."""
+    with cli.errors(parser):
+        prep, link, token = options.prepare_tank(
+            parser, argv, command, build=build, default_dir=default_dir
+        )
+        try:
+            results = work(prep, link, token=token)
+        except options.tank_failures() as err:
+            return options.tank_failure(parser, err, prep.path)
+    if results is None:  # stopped early (stop_after, tests)
+        print(f"stopped; continue with: {parser.prog} --resume {prep.path}")
+        return 0
+    summary(results, prep.settings)
+    return 0
