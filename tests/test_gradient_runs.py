@@ -520,12 +520,13 @@ def test_td3_gymnax_resume_rules(tmp_path, capsys, monkeypatch):
 
 def test_td3_gymnax_python_api_refuses_a_wrong_type(tmp_path):
     pytest.importorskip("gymnax")
-    from experiments import td3_gymnax
+    from experiments.gymnax import training
+    from experiments.gymnax.settings import GymnaxSettings
 
     with pytest.raises(SettingsError, match="must be a GymnaxSettings"):
-        td3_gymnax.run({"seeds": 1}, tmp_path / "r")
+        training.run({"seeds": 1}, tmp_path / "r")
     with pytest.raises(SettingsError, match="run_dir must be a folder path"):
-        td3_gymnax.run(td3_gymnax.GymnaxSettings(), None)
+        training.run(GymnaxSettings(), None)
     with pytest.raises(SettingsError, match="seeds"):
-        td3_gymnax.GymnaxSettings(seeds="5")
-    assert td3_gymnax.GymnaxSettings(seeds=np.int64(2)).seeds == 2
+        GymnaxSettings(seeds="5")
+    assert GymnaxSettings(seeds=np.int64(2)).seeds == 2
