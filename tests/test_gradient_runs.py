@@ -442,9 +442,11 @@ def test_python_api_run_resumes_from_the_command_line(tmp_path):
 @pytest.fixture
 def gymnax_no_compute(monkeypatch):
     pytest.importorskip("gymnax")
-    import agents.trainer
+    # patched where the gymnax library looks it up: a patch of agents.trainer reaches
+    # only a library first imported under it, which then keeps the fake
+    from experiments.gymnax import experiment
 
-    monkeypatch.setattr(agents.trainer, "make_trainer",
+    monkeypatch.setattr(experiment, "make_trainer",
                         lambda *a, **k: pytest.fail("computed before refusing"))
 
 
@@ -504,9 +506,9 @@ def test_td3_gymnax_resume_rules(tmp_path, capsys, monkeypatch):
     assert _manifest(run)["state"]["status"] == "finished"
     assert (run / "summary.json").is_file() and (run / "learning_curve.png").is_file()
     # Finished: the figure is redrawn from the summary, nothing trained.
-    import agents.trainer
+    from experiments.gymnax import experiment
 
-    monkeypatch.setattr(agents.trainer, "make_trainer",
+    monkeypatch.setattr(experiment, "make_trainer",
                         lambda *a, **k: pytest.fail("computed"))
     assert td3_gymnax.main(["--resume", str(run)]) == 0
     assert "the run is finished" in capsys.readouterr().out
