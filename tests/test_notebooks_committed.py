@@ -15,10 +15,10 @@ import nbclient
 import nbformat
 import pytest
 
-from experiments import reproduce
+from experiments.studies import folders
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-STUDY = reproduce.COMMITTED
+STUDY = folders.COMMITTED
 
 pytestmark = pytest.mark.skipif(
     not (STUDY / "sweep-paper" / "sweep").is_dir(), reason="no committed study here"
@@ -41,7 +41,7 @@ def _printed(name: str, monkeypatch) -> str:
 
 def test_static_map_shows_the_committed_sweep(monkeypatch):
     # a sweep of one's own under runs/ comes first (on a clean clone: the committed)
-    folder = reproduce.finished_run(
+    folder = folders.finished_run(
         ROOT / "runs" / "sweep-paper", STUDY / "sweep-paper" / "sweep"
     )
     text = _printed("02_static_map.ipynb", monkeypatch)
@@ -57,11 +57,11 @@ def test_static_map_shows_the_committed_sweep(monkeypatch):
 
 
 @pytest.mark.skipif(
-    reproduce.finished_run(STUDY / "main-paper" / "td3") is None,
+    folders.finished_run(STUDY / "main-paper" / "td3") is None,
     reason="no committed main job here",
 )
 def test_rl_results_show_the_committed_main_job(monkeypatch):
-    run = reproduce.finished_run(
+    run = folders.finished_run(
         ROOT / "runs" / "drag-paper-s5", STUDY / "main-paper" / "td3"
     )
     text = _printed("03_rl_results.ipynb", monkeypatch)

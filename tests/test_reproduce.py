@@ -10,6 +10,7 @@ import pytest
 
 from agents import runfolder
 from experiments import reproduce
+from experiments.studies import common, folders, runner
 
 
 def test_replace_blocks_leaves_the_prose_alone():
@@ -24,29 +25,29 @@ def test_replace_blocks_leaves_the_prose_alone():
         "a": "<!-- reproduce: a -->\nNEW\n<!-- /reproduce: a -->",
         "c": "<!-- reproduce: c -->\nC\n<!-- /reproduce: c -->",
     }
-    out, missing = reproduce.replace_blocks(text, new)
+    out, missing = common.replace_blocks(text, new)
     assert out == text.replace("old a", "NEW")
     assert missing == ["c"]
-    assert reproduce.read_blocks(out)["a"] == new["a"]
+    assert common.read_blocks(out)["a"] == new["a"]
 
 
 def test_folder_status(tmp_path):
-    assert reproduce.folder_status(tmp_path / "none") == "new"
+    assert folders.folder_status(tmp_path / "none") == "new"
     (tmp_path / "empty").mkdir()
-    assert reproduce.folder_status(tmp_path / "empty") == "new"
+    assert folders.folder_status(tmp_path / "empty") == "new"
     run = runfolder.create(tmp_path / "r", "toy", settings={})
-    assert reproduce.folder_status(run.path) == "unfinished"
+    assert folders.folder_status(run.path) == "unfinished"
     run.finish()
-    assert reproduce.folder_status(run.path) == "finished"
+    assert folders.folder_status(run.path) == "finished"
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "x").write_text("")
     with pytest.raises(runfolder.RunError, match="manifest"):
-        reproduce.folder_status(tmp_path / "junk")
+        folders.folder_status(tmp_path / "junk")
     # the notebooks' choice: the first finished folder, passing over the rest
     other = runfolder.create(tmp_path / "other", "toy", settings={})
     other.finish()
     going = runfolder.create(tmp_path / "going", "toy", settings={})  # unfinished
-    pick = reproduce.finished_run
+    pick = folders.finished_run
     assert pick(tmp_path / "none", tmp_path / "junk", run.path, other.path) == run.path
     assert pick(going.path, other.path, run.path) == other.path
     assert pick(tmp_path / "none", tmp_path / "junk", going.path) is None
@@ -63,14 +64,14 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     assert (
         reproduce.main(["--small", *only, "--run-dir", str(out), "--no-progress"]) == 0
     )
-    text = (out / reproduce.GENERATED).read_text()
-    blocks = reproduce.read_blocks(text)
+    text = (out / runner.GENERATED).read_text()
+    blocks = common.read_blocks(text)
     assert set(blocks) == set(reproduce.STUDIES)
     assert "| Cd0 (ε = 0) |" in blocks["sweep-paper"]
     main = blocks["main-paper"]
     assert "| episode | seed 0 | seed 1 |" in main and "Deterministic policy" in main
     summary = json.loads((out / "main-paper" / "td3" / "summary.json").read_text())
-    first = f"| 1 | {reproduce._cell(summary['cd_late_mean'][0][0])} |"
+    first = f"| 1 | {common.cell(summary['cd_late_mean'][0][0])} |"
     assert first in main  # the table is the run's numbers
     # the gradient policy, then TD3's main job of the same seed (training and
     # deterministic), each a row of the runs' numbers
@@ -80,7 +81,7 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
         for line in blocks["gradient-policy"].splitlines()
         if line.startswith("| paper, seed 0 |")
     )
-    cell = reproduce._cell
+    cell = common.cell
     assert mine[1] == cell(json.loads(policy.read_text())["final_cd_late"])
     assert td3[1] == cell(summary["final_cd_late_per_seed"][0])
     assert td3[4] == cell(summary["final_eval_cd_late_per_seed"][0])
@@ -91,7 +92,7 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     def no_run(*a, **k):
         raise AssertionError("a finished part ran again")
 
-    monkeypatch.setattr(reproduce, "run_part", no_run)
+    monkeypatch.setattr(runner, "run_part", no_run)
     target = tmp_path / "RESULTS.md"
     target.write_text(
         "prose before\n<!-- reproduce: main-paper -->\nstale\n"
@@ -122,7 +123,7 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     assert len(note) == 1 and "sweep-paper" in note[0] and "main-paper" not in note[0]
     # --tables-from: the same blocks from the folder alone, which it only reads
     # (the resume above added its few seconds to the wall times: its blocks)
-    blocks = reproduce.read_blocks((out / reproduce.GENERATED).read_text())
+    blocks = common.read_blocks((out / runner.GENERATED).read_text())
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     target.write_text(
         "a\n<!-- reproduce: sweep-paper -->\nold\n<!-- /reproduce: sweep-paper -->\nb\n"
@@ -131,7 +132,7 @@ def test_small_study_writes_every_block_and_resumes(tmp_path, monkeypatch, capsy
     assert target.read_text() == f"a\n{blocks['sweep-paper']}\nb\n"
     capsys.readouterr()
     assert reproduce.main(["--tables-from", str(out)]) == 0
-    assert reproduce.read_blocks(capsys.readouterr().out) == blocks
+    assert common.read_blocks(capsys.readouterr().out) == blocks
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
 
 
@@ -150,7 +151,7 @@ def test_a_study_cut_between_parts_keeps_the_time_of_the_parts_it_finished(
         time.sleep(0.3)
         runfolder.create(folder, part.module).finish()
 
-    monkeypatch.setattr(reproduce, "run_part", fake_part)
+    monkeypatch.setattr(runner, "run_part", fake_part)
     out = tmp_path / "repro"
     argv = ["--small", "--only", "gradient-static", "--no-progress"]
     with pytest.raises(RuntimeError, match="killed"):
@@ -168,13 +169,13 @@ def test_every_study_has_parts_at_both_sizes(tmp_path):
 
 
 def test_tables_from_only_prints_the_named_finished_studies(tmp_path, capsys):
-    committed = reproduce.COMMITTED
+    committed = folders.COMMITTED
     if not (committed / runfolder.MANIFEST).is_file():
         pytest.skip("no committed reproduce folder")
     assert (
         reproduce.main(["--tables-from", str(committed), "--only", "sweep-paper"]) == 0
     )
-    assert list(reproduce.read_blocks(capsys.readouterr().out)) == ["sweep-paper"]
+    assert list(common.read_blocks(capsys.readouterr().out)) == ["sweep-paper"]
     # a study the folder has not finished is named, with what it has
     manifest = json.loads((committed / runfolder.MANIFEST).read_text())
     manifest["state"].update(studies_done=["sweep-paper"], wall_s={"sweep-paper": 1.0})
@@ -195,11 +196,11 @@ def test_results_md_blocks_are_what_the_committed_folder_generates(capsys):
         pytest.skip("no committed reproduce folder")
     assert reproduce.main(["--tables-from", str(folder)]) == 0
     out = capsys.readouterr().out
-    fresh = reproduce.read_blocks(out)
-    committed = reproduce.read_blocks((root / "RESULTS.md").read_text())
+    fresh = common.read_blocks(out)
+    committed = common.read_blocks((root / "RESULTS.md").read_text())
     assert fresh, "the committed folder names no finished study"
     for name, text in fresh.items():
         assert committed.get(name) == text, f"RESULTS.md block {name} differs"
     # and the folder's own generated file is today's tables of it, not an older
     # program's (regenerate it with --tables-from after copying a study in)
-    assert (folder / reproduce.GENERATED).read_text() == out
+    assert (folder / runner.GENERATED).read_text() == out
