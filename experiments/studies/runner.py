@@ -113,6 +113,9 @@ def run_part(folder: pathlib.Path, part: Part, *, progress: bool) -> None:
     ]
     if not progress:
         argv.append("--no-progress")
+    # the part's command runs in this process, named by its Part: a kill -9 of the
+    # study stops its part with it (a child process would outlive it and hold the
+    # part's folder against the study's --resume)
     module = importlib.import_module(part.module)
     with contextlib.ExitStack() as stack:
         if part.tank is not None:
