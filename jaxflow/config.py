@@ -13,6 +13,7 @@ g/D = 0.2. The numbers themselves are written once, in :mod:`jaxflow.paper`.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -41,6 +42,10 @@ def _is_number(x) -> bool:
         x, bool
     )
 
+
+#: The coarsest grid the tests and small runs use: a control cylinder (d = D/8) then
+#: spans one cell. Fewer cells per D do not resolve the bodies at all.
+MIN_CELLS_PER_D = 8
 
 #: Largest Courant number ``max speed * dt / h`` the Heun + QUICK step is allowed.
 CFL_LIMIT = 1.0
@@ -220,6 +225,24 @@ class FlowConfig:
         return d
 
 
+def same_flow(stored: dict, current: dict) -> bool:
+    """Whether a stored flow (a run folder's ``flow``, :meth:`FlowConfig.to_dict`) is
+    the flow about to run.
+
+    Flow-config fields added since the folder was written compare at their defaults,
+    so a newer version of the code can still resume an older run (the numerics'
+    scheme version is checked by the run protocol).
+    """
+    defaults = {
+        f.name: f.default
+        for f in dataclasses.fields(FlowConfig)
+        if f.default is not dataclasses.MISSING
+    }
+    base = json.loads(json.dumps(defaults))
+    a, b = json.loads(json.dumps(stored)), json.loads(json.dumps(current))
+    return {**base, **a} == {**base, **b}
+
+
 #: Below the stability limit by this factor where the time step is scaled.
 DT_SAFETY = 0.8
 
@@ -266,6 +289,20 @@ def steps_per_interval(dt: float, interval: float = ACTION_DT) -> int:
             f"e.g. {interval / k:.6g}"
         )
     return round(steps)
+
+
+def option_changes(source) -> dict:
+    """The ``FlowConfig`` changes of a command's ``re``, ``domain`` (length, height)
+    and ``immersion`` options, read from ``source`` (parsed options or a command's
+    settings); unset ones are left out, so a preset keeps its own."""
+    changes = {}
+    if getattr(source, "re", None) is not None:
+        changes["re"] = source.re
+    if getattr(source, "domain", None) is not None:
+        changes["length"], changes["height"] = source.domain
+    if getattr(source, "immersion", None) is not None:
+        changes["immersion"] = source.immersion
+    return changes
 
 
 def three_cylinders(
