@@ -26,7 +26,8 @@ from tank_testing import FUZZ, emulator, fault_of, read_log
 from jaxflow.tank import emulator as te
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank import protocol as tp
-from jaxflow.tank.env import REFUSED, make_tank_env
+from jaxflow.tank.env import make_tank_env
+from jaxflow.tank.session import REFUSED
 from jaxflow.tank.tow import LEASE_FORM
 
 INFO_NUMBERS = protocol.TANK_INFO_FIELDS[1:]

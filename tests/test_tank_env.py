@@ -11,7 +11,8 @@ from agents import checkpoint
 from agents.td3 import TD3Config, TD3Params
 from agents.trainer import TrainConfig, make_trainer, train_loop
 from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
-from jaxflow.tank.env import TankAborted, TankLinkLost, make_tank_env
+from jaxflow.tank.client import TankAborted, TankLinkLost
+from jaxflow.tank.env import make_tank_env
 
 TD3 = dict(obs_dim=2, hidden=(8, 8), batch_size=8, capacity=500)
 

@@ -33,7 +33,7 @@ from experiments.tank import control
 from jaxflow.tank import emulator as te
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank.__main__ import main as tank_main
-from jaxflow.tank.env import TankClient, TankLinkLost
+from jaxflow.tank.client import TankClient, TankLinkLost
 
 TINY = ["--hidden", "8", "8", "--batch", "8", "--updates", "5"]
 #: A lockstep tow of 2 s (8 live actions at 10 Hz), no carriage return.

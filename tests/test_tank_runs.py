@@ -27,7 +27,7 @@ from experiments import tank_drag_reduction as tdr
 from experiments.flowrl.records import read_metrics
 from experiments.tank import control
 from experiments.tank.settings import TankLink, TankSettings
-from jaxflow.tank.env import TankLinkLost
+from jaxflow.tank.client import TankLinkLost
 
 TINY = ["--hidden", "8", "8", "--batch", "8", "--updates", "5"]
 SETTINGS = dict(episodes=2, hidden=(8, 8), batch_size=8, updates=5)

@@ -67,7 +67,8 @@ from jaxflow import files, validate
 from jaxflow.envs.cylinders import CASES, REWARD_PARAMS, EnvParams
 from jaxflow.envs.wrappers import FilteredParams, KalmanFilterObservation
 from jaxflow.filters import KalmanParams
-from jaxflow.tank.env import TankAborted, TankLinkLost, make_tank_env
+from jaxflow.tank.client import TankAborted, TankLinkLost
+from jaxflow.tank.env import make_tank_env
 
 COMMAND = "experiments.tank_drag_reduction"
 #: The late window starts this long after control goes live (tank seconds): about

@@ -20,7 +20,7 @@ from experiments.tank.settings import (
 from jaxflow import paper
 from jaxflow.envs.cylinders import CASES
 from jaxflow.tank import rpc
-from jaxflow.tank.env import TankError
+from jaxflow.tank.client import TankError
 
 #: Options that may be given anew beside --resume: how to reach the tank.
 LINK_OPTIONS = ("tank", "token", "token_file", "timeout", "retries")

@@ -41,10 +41,7 @@ coefficients, with the tank's ``eps_max`` (3.66) and ``C_f`` (0.0097).
 from __future__ import annotations
 
 import contextlib
-import http.client
 import math
-import time
-import xmlrpc.client
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -61,107 +58,8 @@ from jaxflow.envs.cylinders import (
     reward,
     sanitise_action,
 )
-from jaxflow.tank import protocol, rpc
-
-#: Status codes a callback returns (0: fine).
-OK, ABORTED, LINK_LOST, REFUSED, SHORT_TOW = 0, 1, 2, 3, 4
-
-
-class TankError(RuntimeError):
-    """A tow failed; the episode was not stored and the last checkpoint stands.
-
-    ``seed``, ``episode`` (1-based) and ``step`` say where, when the trainer raised it.
-    """
-
-    def __init__(self, message, seed=None, episode=None, step=None, t=None):
-        super().__init__(message)
-        self.seed, self.episode, self.step, self.t = seed, episode, step, t
-
-
-class TankAborted(TankError):
-    """The tank aborted the tow (watchdog, emergency stop) or refused a call."""
-
-
-class TankLinkLost(TankError):
-    """The tank did not answer after the retries."""
-
-
-class TankClient:
-    """Protocol T calls with retries: the host side of :class:`TankEnv`.
-
-    Connection errors (refused, reset, timed out) and a busy tank (HTTP 503: all its
-    connections taken) are retried ``retries`` times with exponential backoff from
-    ``backoff_s``; an XML-RPC fault is the tank's answer and is not retried; any
-    other HTTP refusal (401: not the tank's token) is a :class:`TankLinkLost` at
-    once. ``start_timeout_s`` bounds ``tank.start_episode``, which waits for the
-    carriage to return. The token travels in a header only (``rpc.connect``), and
-    every error text is scrubbed of it (``rpc.scrub``): errors end up in run
-    folders.
-    """
-
-    def __init__(
-        self,
-        url: str,
-        *,
-        token: str | None = None,
-        timeout_s: float = 10.0,
-        start_timeout_s: float = 600.0,
-        retries: int = 4,
-        backoff_s: float = 0.25,
-    ):
-        if retries < 0 or backoff_s < 0 or timeout_s <= 0:
-            raise ValueError("retries, backoff_s must be >= 0 and timeout_s > 0")
-        self._proxy = rpc.connect(url, token=token, timeout=timeout_s)
-        self._slow = rpc.connect(url, token=token, timeout=start_timeout_s)
-        self.url = url  # checked by rpc.connect: no credentials in it
-        self.retries, self.backoff_s = int(retries), float(backoff_s)
-        self._token = token or None
-
-    def _scrub(self, text: str) -> str:
-        return rpc.scrub(text, self._token)
-
-    def call(self, method: str, *args, slow: bool = False):
-        proxy = self._slow if slow else self._proxy
-        delay, last = self.backoff_s, None
-        for attempt in range(self.retries + 1):
-            try:
-                return getattr(proxy, method)(*args)
-            except xmlrpc.client.Fault:
-                raise
-            except xmlrpc.client.ProtocolError as err:
-                if not rpc.is_busy(err):
-                    hint = ""
-                    if err.errcode in (401, 403):
-                        hint = (
-                            ": the token is missing or not the tank's; give it with "
-                            "--token-file or JAXFLOW_TOKEN"
-                        )
-                    raise TankLinkLost(
-                        self._scrub(
-                            f"lost the tank at {self.url}: it refused {method} "
-                            f"(HTTP {err.errcode} {err.errmsg}{hint}); restart the "
-                            "run with --resume to go on from the last checkpoint"
-                        )
-                    ) from None
-                last = err
-            except (OSError, http.client.HTTPException) as err:  # incl. timeouts
-                last = err
-            if attempt < self.retries:
-                time.sleep(delay)
-                delay *= 2
-        raise TankLinkLost(
-            self._scrub(
-                f"lost the tank at {self.url}: {method} failed {self.retries + 1} "
-                f"times ({type(last).__name__}: {last}); restart the run with "
-                "--resume to go on from the last checkpoint"
-            )
-        )
-
-    def info(self) -> dict:
-        try:
-            return protocol.check_info(self.call("tank.info"))
-        except protocol.PayloadError as err:
-            raise ValueError(f"the tank at {self.url}: {err}") from None
+from jaxflow.tank.client import TankClient, TankError
+from jaxflow.tank.session import OK, TowSession
 
 
 class TankState(NamedTuple):
@@ -198,15 +96,9 @@ class TankEnv:
         if self.n_actions < 1:
             raise ValueError(f"the tank's tow has no live part: {f}")
         self.one_action = one_action
-        self.on_step = on_step
-        self._dry = False
-        self._failed: TankError | None = None
-        self._towing = False
-        self._lease: str | None = None  # the tow's lease, where the tank gave one
-        self._episodes = 0
-        #: One record per tow (host wall times): when start_episode was called,
-        #: when the tow started and ended, and how it ended.
-        self.tows: list[dict] = []
+        self.session = TowSession(
+            client, f, n_actions=self.n_actions, n_live=self.n_live, on_step=on_step
+        )
         self._tank = self._tank_primitive()
 
     # -- gymnax-style interface ------------------------------------------------------
@@ -236,7 +128,7 @@ class TankEnv:
 
     def reset(self, key, params: EnvParams | None = None):
         out = io_callback(
-            self._reset_host,
+            self.session.reset,
             (
                 jax.ShapeDtypeStruct((2,), jnp.float32),
                 jax.ShapeDtypeStruct((), jnp.int32),
@@ -285,198 +177,28 @@ class TankEnv:
     def still_tow(self, late_s: float) -> np.ndarray:
         """One whole tow at zero rotation, on the host (not jitted): the drag of
         every interval ending at ``t >= late_s``, e.g. for Cd0 of eta."""
-        started = self.client.call("tank.start_episode", slow=True)
-        lease, cd = (), []  # the lease, sent where the tank gave one
-        try:
-            given = protocol.check_start_reply(started)[1]
-            lease = () if given is None else (given,)
-            while True:
-                out = protocol.check_step_reply(
-                    self.client.call("tank.step", 0.0, 0.0, *lease)
-                )
-                if out["t"] >= late_s - 1e-9 and out["live"]:
-                    cd.append(float(out["cd"]))
-                if out["done"]:
-                    break
-        finally:
-            with contextlib.suppress(Exception):
-                self.client.call("tank.end_episode", *lease)
-        if not cd:
-            raise ValueError(f"the tow had no live interval after t = {late_s} s")
-        return np.asarray(cd)
+        return self.session.still_tow(late_s)
 
     # -- the trainer's hooks -------------------------------------------------------
     @contextlib.contextmanager
     def offline(self):
         """Answer every call without the tank (zeros), to compile before a tow
         (the trainer's ``offline`` hook, ``agents.trainer.precompile``)."""
-        self._dry = True
+        self.session.dry = True
         try:
             yield
         finally:
-            self._dry = False
+            self.session.dry = False
 
     def failure_error(self, *, seed, episode, step, t) -> TankError:
-        err = self._failed or TankAborted("the tow failed for an unrecorded reason")
-        where = f" (episode {episode}, live step {step})"
-        out = type(err)(
-            f"{err}{where}; the episode was not stored and the last checkpoint stands",
-            seed=seed,
-            episode=episode,
-            step=step,
-            t=t,
-        )
-        return out
+        return self.session.failure_error(seed=seed, episode=episode, step=step, t=t)
 
-    # -- host side (never raises: a status goes back with the result) -------------
-    def _leased(self, *args) -> tuple:
-        """``args`` and the tow's lease, where the tank gave one (protocol T, "One
-        client per tow"); a tank that gives none gets the table's arguments."""
-        return args if self._lease is None else (*args, self._lease)
+    @property
+    def tows(self) -> list[dict]:
+        """The record of every tow (:attr:`~jaxflow.tank.session.TowSession.tows`)."""
+        return self.session.tows
 
-    def _fail(self, err: TankError, status: int) -> int:
-        if self._failed is None:
-            self._failed = err
-            if self.tows and "ended" not in self.tows[-1]:
-                self.tows[-1].update(ended=time.time(), status=str(err))
-        if self._towing:  # best effort: send the carriage back, motors off
-            self._towing = False
-            with contextlib.suppress(Exception):
-                self.client.call("tank.end_episode", *self._leased())
-        self._lease = None
-        return status
-
-    def _reset_host(self):
-        zeros = np.zeros(2, np.float32)
-        if self._dry:
-            return zeros, np.int32(OK)
-        self._failed = None
-        try:
-            if self._towing:  # a tow left running (an aborted episode)
-                self._towing = False
-                with contextlib.suppress(xmlrpc.client.Fault):
-                    self.client.call("tank.end_episode", *self._leased())
-            self._lease = None
-            called = time.time()
-            started = self.client.call("tank.start_episode", slow=True)
-            self._towing = True  # before the checks: a bad reply still ends the tow
-            episode, self._lease = protocol.check_start_reply(started)
-            self.tows.append(
-                {
-                    "tow": len(self.tows) + 1,
-                    "episode": episode,
-                    "start_called": called,
-                    "started": time.time(),
-                }
-            )
-            still = float(self.facts["still_s"])
-            while True:  # the still part: zero rotation until control goes live
-                out = protocol.check_step_reply(
-                    self.client.call("tank.step", *self._leased(0.0, 0.0))
-                )
-                obs = np.asarray([out["cd"], out["cl"]], np.float32)
-                if out["t"] >= still - 0.5 * self.control_dt or out["done"]:
-                    break
-            if out["done"] or out["live"] and out["t"] > still + 0.5 * self.control_dt:
-                return zeros, np.int32(
-                    self._fail(
-                        TankAborted(
-                            f"the tow went live before the reset finished (t = "
-                            f"{out['t']:.2f} s, still part {still} s)"
-                        ),
-                        SHORT_TOW,
-                    )
-                )
-            if not np.all(np.isfinite(obs)):
-                raise ValueError(f"the tank sent non-finite forces {out}")
-            return obs, np.int32(OK)
-        except TankError as err:
-            return zeros, np.int32(self._fail(err, LINK_LOST))
-        except xmlrpc.client.Fault as err:
-            return zeros, np.int32(
-                self._fail(TankAborted(f"the tank refused the reset: {err}"), ABORTED)
-            )
-        except Exception as err:  # noqa: BLE001 - reported by the host after the call
-            return zeros, np.int32(
-                self._fail(
-                    TankAborted(f"reset failed: {type(err).__name__}: {err}"), REFUSED
-                )
-            )
-
-    def _step_host(self, a12, k):
-        k = int(k)
-        zeros = np.zeros(2, np.float32)
-
-        def result(obs, t, live, done, status):
-            return (
-                np.asarray(obs, np.float32),
-                np.float32(t),
-                np.bool_(live),
-                np.bool_(done),
-                np.int32(status),
-            )
-
-        if self._dry:
-            return result(zeros, (k + 1) * self.control_dt, True, False, OK)
-        if self._failed is not None:
-            return result(zeros, 0.0, False, True, ABORTED)
-        a1, a2 = (float(x) for x in np.asarray(a12, np.float64))
-        try:
-            out = protocol.check_step_reply(
-                self.client.call("tank.step", *self._leased(a1, a2))
-            )
-            obs = np.asarray([out["cd"], out["cl"]], np.float32)
-            if not np.all(np.isfinite(obs)):  # finite doubles beyond float32
-                raise ValueError(f"the tank sent non-finite forces {out}")
-            last = k + 1 >= self.n_actions
-            if out["done"] and not last:
-                status = self._fail(
-                    TankAborted(
-                        f"the tow ended after {k + 1} of {self.n_actions} live steps: "
-                        f"more than the {self.n_live - self.n_actions} spare "
-                        "intervals were lost to steps arriving late (check the "
-                        "link's latency, or raise spare_s)"
-                    ),
-                    SHORT_TOW,
-                )
-                return result(zeros, out["t"], False, True, status)
-            if last:
-                self._towing = False
-                ended = self.client.call("tank.end_episode", *self._leased())
-                self._lease = None
-                self._episodes = int(ended.get("episode", self._episodes + 1))
-                if self.tows:
-                    self.tows[-1].update(
-                        ended=time.time(),
-                        status="ok",
-                        samples=int(ended.get("samples", -1)),
-                    )
-            if self.on_step is not None:
-                with contextlib.suppress(Exception):
-                    self.on_step(k, float(obs[0]), float(obs[1]))
-            return result(obs, out["t"], out["live"], out["done"] or last, OK)
-        except TankError as err:
-            return result(zeros, 0.0, False, True, self._fail(err, LINK_LOST))
-        except xmlrpc.client.Fault as err:
-            code = ABORTED if err.faultCode == protocol.ABORTED else REFUSED
-            return result(
-                zeros,
-                0.0,
-                False,
-                True,
-                self._fail(TankAborted(f"the tank refused step {k + 1}: {err}"), code),
-            )
-        except Exception as err:  # noqa: BLE001 - reported by the host after the call
-            return result(
-                zeros,
-                0.0,
-                False,
-                True,
-                self._fail(
-                    TankAborted(f"step {k + 1}: {type(err).__name__}: {err}"), REFUSED
-                ),
-            )
-
+    # -- the tank as one ordered callback -------------------------------------------
     def _tank_primitive(self):
         shapes = (
             jax.ShapeDtypeStruct((2,), jnp.float32),
@@ -488,7 +210,7 @@ class TankEnv:
 
         @custom_vmap
         def tank(a12, k):
-            return io_callback(self._step_host, shapes, a12, k, ordered=True)
+            return io_callback(self.session.step, shapes, a12, k, ordered=True)
 
         @tank.def_vmap
         def _batched(axis_size, in_batched, a12, k):
