@@ -27,7 +27,7 @@ from jaxflow.tank import calibration as tcal
 from jaxflow.tank import protocol, rpc
 from jaxflow.tank import protocol as tp
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = {"hidden": (16, 16), "batch": 8, "capacity": 5000}
 TINY_ARGS = ["--hidden", "16", "16", "--batch", "8", "--capacity", "5000"]
 FUZZ = settings(max_examples=150, deadline=None)

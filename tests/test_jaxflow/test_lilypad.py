@@ -9,7 +9,7 @@ import pytest
 
 from jaxflow.lilypad import read_bdim
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def test_read_bdim_layout(tmp_path):

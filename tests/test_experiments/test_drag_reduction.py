@@ -31,7 +31,7 @@ from jaxflow import brinkman, static
 from jaxflow.bodies import BandOverlapWarning
 from jaxflow.wake import developed_wake
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 # runhelp.COARSE_TASK: 9 actions per episode, the late window t >= 1.75 its last 3.
 SMALL = [
     *COARSE_TASK,

@@ -22,7 +22,7 @@ from agents.tank.refusal import Refused
 from jaxflow import files, filters, paper
 from jaxflow.tank import protocol
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = {"hidden": (16, 16), "batch": 8, "capacity": 5000}
 
 

@@ -17,7 +17,7 @@ import shlex
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 DOCUMENTS = ["README.md", "RESULTS.md", "VALIDATION.md", "BENCHMARKS.md"] + sorted(
     str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")
 )

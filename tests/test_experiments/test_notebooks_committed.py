@@ -17,7 +17,7 @@ import pytest
 
 from experiments.studies import folders
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 STUDY = folders.COMMITTED
 
 pytestmark = pytest.mark.skipif(

@@ -183,7 +183,7 @@ def test_bad_train_config_is_refused():
 SHARDED = """
 import json, sys
 import jax, numpy as np
-sys.path.insert(0, {tests!r})
+sys.path[:0] = {paths!r}
 import test_trainer as t
 import jax.numpy as jnp
 from flows import tiny_three
@@ -209,14 +209,15 @@ print(json.dumps({{"devices": len(leaf.sharding.device_set), "gathers": gathers,
 
 
 def test_seed_axis_is_sharded_over_two_forced_cpu_devices():
-    tests = str(pathlib.Path(__file__).parent)
+    here = pathlib.Path(__file__).parent
+    tests = str(here.parent)
     env = dict(
         os.environ,
         XLA_FLAGS="--xla_force_host_platform_device_count=2",
         JAX_PLATFORMS="cpu",
     )
     out = subprocess.run(
-        [sys.executable, "-c", SHARDED.format(tests=tests)],
+        [sys.executable, "-c", SHARDED.format(paths=[str(here), tests])],
         capture_output=True,
         text=True,
         env=env,

@@ -190,7 +190,7 @@ def test_tables_from_only_prints_the_named_finished_studies(tmp_path, capsys):
 def test_results_md_blocks_are_what_the_committed_folder_generates(capsys):
     """RESULTS.md's blocks are never edited by hand: regenerating them from the
     committed ``results/reproduce`` (read only) gives the same text, block by block."""
-    root = pathlib.Path(__file__).resolve().parents[1]
+    root = pathlib.Path(__file__).resolve().parents[2]
     folder = root / "results" / "reproduce"
     if not (folder / runfolder.MANIFEST).is_file():
         pytest.skip("no committed reproduce folder")

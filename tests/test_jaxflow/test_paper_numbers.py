@@ -19,7 +19,7 @@ import pytest
 
 from jaxflow import paper
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TABLE = ROOT / "jaxflow" / "paper.py"
 PACKAGES = ("jaxflow", "agents", "experiments")
 

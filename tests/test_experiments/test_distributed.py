@@ -48,7 +48,7 @@ from agents import checkpoint
 from experiments import drag_reduction
 from experiments.flowrl import options
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 JOB = [
     *COARSE_TASK,
     "--updates",
