@@ -5,7 +5,8 @@
   +-1 std band; several: the mean over seeds with a +-1 std band over seeds, and each
   seed thin; the deterministic evaluation's late-window values (``--eval-every``) as
   squares. Cd0 and Cd* as dashed lines (Fig. 3a): a static sweep's of the same flow,
-  or the run's own two static points (``flow_reference.static_reference``).
+  or the run's own two static points
+  (``experiments.flowrl.reference.static_reference``).
 * ``traces.png``: Cd and the rotation rates against time in chosen episodes (Fig. 3d).
 * ``power_gain.png`` (power task): eta per episode beside the static eta curve along
   eps1 = -eps2 (Fig. 4a).
@@ -16,9 +17,9 @@ Episode axes carry whole episodes only.
 
 Everything is read back from the run folder (``metrics.csv``, ``traces/``), so a
 figure can be redrawn from a finished run without the training state. ``settings``
-is the run's ``flow_settings.Settings`` (the tank's runs give their own settings with
-the fields the figures read: ``preset``, ``reward``, ``filter``, ``one_action``,
-``eps_max``, ``t_start``).
+is the run's ``experiments.flowrl.settings.Settings`` (the tank's runs give their own
+settings with the fields the figures read: ``preset``, ``reward``, ``filter``,
+``one_action``, ``eps_max``, ``t_start``).
 """
 
 from __future__ import annotations
@@ -186,7 +187,8 @@ def power_gain(run_dir, settings, cd0, ref=None, path=None):
     """eta per episode (late window) and the static eta curve along eps1 = -eps2."""
     plt = _plt()
     run_dir = pathlib.Path(run_dir)
-    # The late-window means recorded per episode (flow_records.episode_stats).
+    # The late-window means recorded per episode
+    # (experiments.flowrl.records.episode_stats).
     episodes, t = _table(run_dir)
     eta, eps2 = t["reward_late_mean"], t["eps2_late_mean"]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))

@@ -1,8 +1,8 @@
 """The static sweep of the same flow that a gradient run compares with (Fan et al.,
 arXiv 2003.03419, Fig. 2: the 13 x 13 sweep of constant rotations): the reading
 errors of its summary as one line naming ``--reference``, raised before any
-computing. The summary itself is ``flow_reference.sweep_reference``'s, which the
-static descent and the policy call inside :func:`reference_errors`."""
+computing. The summary itself is ``experiments.flowrl.reference.sweep_reference``'s,
+which the static descent and the policy call inside :func:`reference_errors`."""
 
 from __future__ import annotations
 

@@ -151,7 +151,8 @@ def build_settings(args) -> SweepSettings:
 
 
 def default_dir(args, settings: SweepSettings) -> pathlib.Path:
-    """``runs/sweep-<preset>``: where ``flow_reference.sweep_reference`` looks."""
+    """``runs/sweep-<preset>``: where ``experiments.flowrl.reference.sweep_reference``
+    looks."""
     return pathlib.Path("runs") / f"sweep-{settings.preset}"
 
 

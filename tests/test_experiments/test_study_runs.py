@@ -144,7 +144,8 @@ def test_simulate_run_refuses_what_is_not_its_settings():
 
 def test_the_sweeps_flow_is_the_learning_commands_flow():
     """Without --dt the sweep takes the learning commands' step (whole steps per
-    0.12 D/U control interval), so ``flow_reference.sweep_reference`` finds it."""
+    0.12 D/U control interval), so ``experiments.flowrl.reference.sweep_reference``
+    finds it."""
     from experiments.flowrl.settings import Settings
 
     for cells in (8, 16, 24, 32):

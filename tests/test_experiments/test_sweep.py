@@ -156,8 +156,8 @@ def test_a_used_folder_is_refused_and_another_configuration_is_not_resumed(
 
 
 def test_the_sweep_is_the_reference_of_the_same_flow(tmp_path, cache):
-    """``flow_reference.sweep_reference`` reads the folder: its manifest's ``flow`` and
-    the summary."""
+    """``experiments.flowrl.reference.sweep_reference`` reads the folder: its
+    manifest's ``flow`` and the summary."""
     from experiments.flowrl.reference import sweep_reference
 
     folder = tmp_path / "s"
