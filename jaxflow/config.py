@@ -72,8 +72,8 @@ class FlowConfig:
     # Body treatment (bodies.IMMERSIONS): "bdim", the blend with the kernel's first
     # moment and only the pressure increment projected after it (Maertens & Weymouth
     # 2015; no first-order error left, VALIDATION.md); "brinkman", the zeroth-order
-    # blend with the full pressure projected after it (first order; the default
-    # before issue 9).
+    # blend with the full pressure projected after it (first order; Brinkman
+    # penalisation as the design first had it).
     immersion: str = "bdim"
     kappa: float = 0.5  # QUICK (1/2); Lily-Pad's scheme is 1/3
     limiter: bool = True  # TVD bound on the face values

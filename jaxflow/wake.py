@@ -34,7 +34,7 @@ from jaxflow.solver import (
 )
 
 #: Bump when the numerics change, so stale snapshots are not reused.
-SCHEME_VERSION = 2  # 2: first-moment immersion and incremental pressure (issue 9)
+SCHEME_VERSION = 2  # 2: first-moment immersion and incremental pressure
 #: Start-up perturbation (see ``solver.initial_state``) used for the developed wake.
 PERTURBATION = 0.1
 

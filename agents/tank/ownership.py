@@ -1,4 +1,5 @@
-"""One client per episode: the guard of protocol A's episodes (issue 18).
+"""One client per episode: the guard of protocol A's episodes (docs/tank_protocol.md,
+"Episode ownership").
 
 An episode belongs to the caller that started it (``Episode.owner``:
 ``jaxflow.tank.rpc.caller()``, the client's ``X-Jaxflow-Client`` id or else its
