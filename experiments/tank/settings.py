@@ -31,7 +31,24 @@ def _check(fn, *args, **kwargs):
 
 
 @dataclasses.dataclass(frozen=True)
-class TankSettings(SettingsBase):
+class TankLearning(SettingsBase):
+    """The TD3 options every tank run and the tank study share (Fan et al., §2.3;
+    the defaults are :mod:`jaxflow.paper`'s): episodes (tows) per seed, seeds one
+    after another, the base seed, the deterministic tows, the updates per episode,
+    the learning rate, the batch and the hidden widths."""
+
+    episodes: int = 10
+    seeds: int = 1
+    seed: int = 0
+    eval_every: int | None = None
+    updates: int = paper.UPDATES_PER_EPISODE
+    learning_rate: float = paper.LEARNING_RATE
+    batch_size: int = paper.BATCH_SIZE
+    hidden: tuple[int, ...] = paper.HIDDEN
+
+
+@dataclasses.dataclass(frozen=True)
+class TankSettings(TankLearning):
     """What a tank training run computes (frozen; stored in the run's config.json,
     compared on ``--resume``).
 
@@ -43,14 +60,6 @@ class TankSettings(SettingsBase):
 
     case: str = "I"
     task: str = "drag"
-    episodes: int = 10
-    seeds: int = 1
-    seed: int = 0
-    eval_every: int | None = None
-    updates: int = paper.UPDATES_PER_EPISODE
-    learning_rate: float = paper.LEARNING_RATE
-    batch_size: int = paper.BATCH_SIZE
-    hidden: tuple[int, ...] = paper.HIDDEN
     explore_std: float | None = None
     gamma: float = paper.GAMMA
     tau: float = paper.TAU
@@ -182,18 +191,13 @@ def study_folder(out: pathlib.Path, case: str, task: str) -> pathlib.Path:
 
 
 @dataclasses.dataclass(frozen=True)
-class TankStudySettings(SettingsBase):
+class TankStudySettings(TankLearning):
     """The settings every task of the study shares (each task's own run folder
-    stores its full ``TankSettings``)."""
+    stores its full ``TankSettings``): 12 tows per seed, 5 seeds, the surrogate's
+    reference."""
 
     episodes: int = 12
     seeds: int = 5
-    seed: int = 0
-    eval_every: int | None = None
-    updates: int = paper.UPDATES_PER_EPISODE
-    learning_rate: float = paper.LEARNING_RATE
-    batch_size: int = paper.BATCH_SIZE
-    hidden: tuple[int, ...] = paper.HIDDEN
     reference: str = "surrogate"
 
     def check(self) -> None:
